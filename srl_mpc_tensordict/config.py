@@ -1,0 +1,169 @@
+"""Configuration value types shared by the env, the MPC and the jobs.
+
+Every choice the paper leaves open is a named field here (SPEC §4.1). ``Formulation.literal()`` is the
+literal reading of SPEC §4; ``Formulation()`` holds the defaults that every MPC controller and training
+use (chosen by measurement, see ``docs/reproduction.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """Differential-drive limits (SPEC §2; not in the paper, our configurable defaults).
+
+    Attributes:
+        v_min_mps, v_max_mps: forward speed bounds [m/s].
+        w_max_radps: |omega| bound [rad/s].
+        dv_max_mps: per-step |Δv| bound [m/s]; dw_max_radps: per-step |Δω| bound [rad/s].
+        v_ref_mps: desired speed [m/s].
+        dt_s: control period [s].
+    """
+
+    v_min_mps: float = -0.5
+    v_max_mps: float = 1.5
+    w_max_radps: float = 1.5
+    dv_max_mps: float = 0.2
+    dw_max_radps: float = 0.4
+    v_ref_mps: float = 1.0
+    dt_s: float = 0.1
+
+    def __post_init__(self):
+        if not self.v_min_mps < self.v_max_mps:
+            raise ValueError(
+                f"RobotLimits: v_min_mps={self.v_min_mps} must be < v_max_mps={self.v_max_mps}"
+            )
+        for name in ("w_max_radps", "dv_max_mps", "dw_max_radps", "dt_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RobotLimits: {name}={getattr(self, name)} must be > 0")
+
+
+@dataclass(frozen=True)
+class Formulation:
+    """HOCBF-MPC formulation: the paper's numbers plus every choice it leaves open.
+
+    Env side (how nominal, reference and GSFs are produced):
+        horizon: T, prediction steps.
+        n_neighbors: K, neighbours kept in the GSF tensor.
+        reference: ``"path"`` (points advance v_ref·Δt along the start→goal line from the robot's
+            projection, θ_ref = path heading; the literal reading) or ``"goal"`` (re-aimed at the goal
+            from the current position every step, θ_ref = bearing to the goal).
+        ref_taper_m: reference speed tapers linearly to 0 within this distance of the goal [m]
+            (0 = no taper, the literal reading).
+        avoid_turn_rad: θ_ref is turned this much to the right while a moving neighbour is within
+            ``avoid_turn_range_m`` ahead (0 = off, the literal reading).
+        nominal: ``"last_control"`` (current state propagated with the last applied control).
+        signed_overlap: for overlapping predicted sets report d̄ = Φ(μ̄) < 0 (signed penetration
+            along the centre direction) instead of 0.
+
+    MPC side (the QP ``SRLMPCModule`` solves):
+        n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
+        rho_obs: penalty weight ρ_obs of the residual.
+        w_theta: fixed heading weight.
+        penalty: ``"hocbf"`` (SRL-MPC), ``"distance"`` (dist_mpc) or ``"none"``.
+        omega_weight_scale: ω is charged ``omega_weight_scale · w_u`` (1 = literal, 0 = only v).
+        increment_limits: enforce |Δu| bounds in the QP.
+        lin_speed_floor_mps: linearise a (nearly) stopped robot as if it moved at this speed, so
+            steering stays visible to the linear model (0 = literal).
+    """
+
+    horizon: int = 5
+    n_neighbors: int = 5
+    reference: str = "goal"
+    ref_taper_m: float = 1.0
+    avoid_turn_rad: float = 0.0
+    avoid_turn_range_m: float = 1.0
+    nominal: str = "last_control"
+    signed_overlap: bool = False
+    n_cbf: int = 3
+    hocbf_horizon: int = 3
+    gamma: float = 0.9
+    rho_obs: float = 1000.0
+    w_theta: float = 0.01
+    penalty: str = "hocbf"
+    omega_weight_scale: float = 0.0
+    increment_limits: bool = True
+    lin_speed_floor_mps: float = 0.0
+
+    def __post_init__(self):
+        _choice("reference", self.reference, ("path", "goal"))
+        _choice("nominal", self.nominal, ("last_control",))
+        _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
+        if self.horizon < 3:
+            raise ValueError(f"Formulation: horizon={self.horizon} must be >= 3 (HOCBF needs k+2)")
+        if not 1 <= self.hocbf_horizon <= self.horizon - 2:
+            raise ValueError(
+                f"Formulation: hocbf_horizon={self.hocbf_horizon} must be in [1, horizon-2="
+                f"{self.horizon - 2}]"
+            )
+        if not 1 <= self.n_cbf <= self.n_neighbors:
+            raise ValueError(
+                f"Formulation: n_cbf={self.n_cbf} must be in [1, n_neighbors={self.n_neighbors}]"
+            )
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
+        for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
+
+    @classmethod
+    def literal(cls, **overrides) -> "Formulation":
+        """The literal reading of SPEC §4 / the paper (ρ_obs 100, path reference, ω charged by w_u)."""
+        base = dict(
+            reference="path",
+            ref_taper_m=0.0,
+            avoid_turn_rad=0.0,
+            rho_obs=100.0,
+            omega_weight_scale=1.0,
+            increment_limits=True,
+            lin_speed_floor_mps=0.0,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def preset(cls, name: str | None, **overrides) -> "Formulation":
+        """``"default"`` / None (our measured defaults) or ``"literal"``; overrides replace fields."""
+        if name in (None, "default"):
+            return cls(**overrides)
+        if name == "literal":
+            return cls.literal(**overrides)
+        raise ValueError(f"formulation={name!r} is unknown; allowed: 'default', 'literal'")
+
+    def replace(self, **changes) -> "Formulation":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class ParamSpace:
+    """λ = [w_p, w_u, d_safe]: initial value, admissible box Λ and increment bounds (SPEC §5)."""
+
+    initial: tuple[float, float, float] = (1.0, 1.0, 0.2)
+    low: tuple[float, float, float] = (0.01, 0.1, 0.2)
+    high: tuple[float, float, float] = (1.0, 10.0, 1.0)
+    delta_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
+    delta_high: tuple[float, float, float] = (0.5, 0.5, 0.1)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Per-robot reward constants (paper eq. rl_reward, Table rl_parameters)."""
+
+    arrival: float = 40.0
+    collision: float = 80.0
+    step: float = 0.05
+    safe: float = 1.0
+    d_safe_min_m: float = 0.2
+    d_safe_max_m: float = 1.0
+    eps_d_m: float = 0.01
+
+
+def _choice(name: str, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"Formulation: {name}={value!r} is not allowed; allowed: {allowed}")
+
+
+__all__ = ["RobotLimits", "Formulation", "ParamSpace", "RewardConfig", "field"]

@@ -1,0 +1,510 @@
+"""``PolygonCrowdEnv``: N differential-drive robots with convex polygon footprints per world.
+
+Batch ``[num_envs]`` worlds × N robots, multi-agent group ``"agents"``. Every step the env also
+produces what the HOCBF-MPC and the policy read (SPEC §3–4, §8): nominal trajectories, the
+path-tracking reference, GSFs and the policy observations.
+
+Specs (B = num_envs, N = robots, V = max vertices, T = horizon, K = neighbours, M = obstacle parts)::
+
+    observation: agents (B, N): state (3), velocity (2), goal (2), start (2), footprint (V, 2),
+                 arrived/collided/active (1) bool, nearest_distance (1),
+                 nominal: states (T+1, 3), controls (T, 2); reference: states (T, 3), controls (T, 2),
+                 gsf: neighbor (K) int64, direction (K, T, 2), distance (K, T),
+                 observation: gsf (3, K, T), self (4), mpc_params (3)
+                 root: episode () int64, step () int64, obstacles.vertices (M, V_o, 2) if M > 0
+    action:      agents.action (2) = v [m/s], ω [rad/s]
+    reward:      agents.reward (1)
+    done:        done/terminated/truncated (1) per world and per robot (agents.*)
+
+Modes: ``"evaluation"`` (one episode per world; it ends when every robot arrived or stopped, or at
+``max_steps``) and ``"training"`` (robots that collide or time out respawn through the partial reset
+``("agents", "_reset")``; arrived robots park as obstacles until their world resets).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .. import keys as K
+from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits
+from ..geometry.gsf import compute_gsf, nearest_and_contact, polygons_from_vertices
+from ..geometry.polygon import pad_polygons, random_polygon, to_world
+from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+class PolygonCrowdEnv(EnvBase):
+    """TorchRL env of polygon robots crossing a workspace (SPEC §2).
+
+    Args:
+        scenario: a named scenario (``random_polygon``, ``cross``, ``nonconvex``, ``circular``,
+            ``traffic``) or ``"custom"`` with ``robots``/``obstacles``.
+        n_robots: N (ignored for custom worlds).
+        num_envs: worlds in the batch.
+        seed: scenario seed; world episode e is drawn from ``numpy.random.default_rng([seed, e])``.
+        mode: ``"evaluation"`` or ``"training"``.
+        world, limits, formulation, params, reward: configuration value types.
+        robots, obstacles: custom world fields (SPEC §8).
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        scenario: str = "random_polygon",
+        n_robots: int = 15,
+        num_envs: int = 1,
+        seed: int = 0,
+        mode: str = "evaluation",
+        world: WorldConfig | None = None,
+        limits: RobotLimits | None = None,
+        formulation: Formulation | None = None,
+        params: ParamSpace | None = None,
+        reward: RewardConfig | None = None,
+        robots: list[dict] | None = None,
+        obstacles: list | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        if mode not in ("evaluation", "training"):
+            raise ValueError(f"mode={mode!r} is not allowed; allowed: 'evaluation', 'training'")
+        if num_envs < 1:
+            raise ValueError(f"num_envs={num_envs} must be >= 1")
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
+        self.scenario = scenario
+        self.mode = mode
+        self.world = world or WorldConfig()
+        self.limits = limits or RobotLimits()
+        self.formulation = formulation or Formulation()
+        self.param_space = params or ParamSpace()
+        self.reward_cfg = reward or RewardConfig()
+        self._custom = None
+        if scenario == "custom":
+            self._custom = custom_layout(robots or [], obstacles, self.world)
+            n_robots = len(self._custom.starts)
+        elif scenario not in ("random_polygon", "cross", "nonconvex", "circular", "traffic"):
+            sample_layout(scenario, n_robots, np.random.default_rng(0), self.world)
+        if n_robots < 1:
+            raise ValueError(f"n_robots={n_robots} must be >= 1")
+        self.n_robots = n_robots
+        probe = self._custom or sample_layout(scenario, n_robots, np.random.default_rng([seed, 0]),
+                                              self.world)
+        self.n_obstacles = len(probe.obstacles)
+        self.max_vertices = max(self.world.vertices_range[1], *(len(f) for f in probe.footprints))
+        self.obstacle_vertices = max([4] + [len(o) for o in probe.obstacles])
+        self.seed = seed
+        self._next_episode = 0
+        # The env holds N robots' physical state as tensors (like VMAS); the tensordict is the view.
+        b, n, v = num_envs, n_robots, self.max_vertices
+        f64 = torch.float64
+        self._state = torch.zeros(b, n, 3, dtype=f64)
+        self._vel = torch.zeros(b, n, 2, dtype=f64)
+        self._goal = torch.zeros(b, n, 2, dtype=f64)
+        self._start = torch.zeros(b, n, 2, dtype=f64)
+        self._foot = torch.zeros(b, n, v, 2, dtype=f64)
+        self._arrived = torch.zeros(b, n, dtype=torch.bool)
+        self._collided = torch.zeros(b, n, dtype=torch.bool)
+        self._params = torch.zeros(b, n, 3, dtype=f64)
+        self._robot_steps = torch.zeros(b, n, dtype=torch.long)
+        self._world_steps = torch.zeros(b, dtype=torch.long)
+        self._episode = torch.zeros(b, dtype=torch.long)
+        self._obstacles = torch.zeros(b, self.n_obstacles, self.obstacle_vertices, 2, dtype=f64)
+        self._obstacle_geoms = None
+        self._respawn_rng: list[np.random.Generator | None] = [None] * b
+        # Episode statistics (SPEC §2 metrics).
+        self.stats = {
+            "arrive_step": torch.full((b, n), -1, dtype=torch.long),
+            "path_m": torch.zeros(b, n, dtype=f64),
+            "speed_sum": torch.zeros(b, n, dtype=f64),
+            "active_frames": torch.zeros(b, n, dtype=torch.long),
+            "collision": torch.zeros(b, dtype=torch.bool),
+            "spawned": torch.zeros(b, dtype=torch.long),
+            "arrivals": torch.zeros(b, dtype=torch.long),
+            "collisions": torch.zeros(b, dtype=torch.long),
+            "timeouts": torch.zeros(b, dtype=torch.long),
+        }
+        self._allow_done_after_reset = mode == "evaluation"
+        self._make_spec()
+
+    # ------------------------------------------------------------------ specs
+    def _make_spec(self):
+        b, n = self.batch_size[0], self.n_robots
+        t, k, v = self.formulation.horizon, self.formulation.n_neighbors, self.max_vertices
+        lim, ps = self.limits, self.param_space
+        bn = (b, n)
+        C = functools.partial(Composite, device=self.device)  # a device-less Composite cannot hold a key named "self"
+        u = lambda *s, dtype=torch.float32: Unbounded(shape=(*bn, *s), dtype=dtype)  # noqa: E731
+        flag = lambda: Categorical(2, shape=(*bn, 1), dtype=torch.bool)  # noqa: E731
+        agents = C(
+            state=u(3), velocity=u(2), goal=u(2), start=u(2), footprint=u(v, 2),
+            arrived=flag(), collided=flag(), active=flag(), nearest_distance=u(1),
+            nominal=C(states=u(t + 1, 3), controls=u(t, 2), shape=bn),
+            reference=C(states=u(t, 3), controls=u(t, 2), shape=bn),
+            gsf=C(
+                neighbor=Bounded(-1, n + self.n_obstacles - 1, shape=(*bn, k), dtype=torch.long),
+                direction=Bounded(-1.0, 1.0, shape=(*bn, k, t, 2)),
+                distance=u(k, t),
+                shape=bn,
+            ),
+            observation=C({"gsf": u(3, k, t), "self": u(4)}, shape=bn),
+            mpc_params=Bounded(torch.tensor(ps.low).expand(*bn, 3), torch.tensor(ps.high).expand(*bn, 3),
+                               shape=(*bn, 3)),
+            shape=bn,
+        )
+        obs = C(
+            agents=agents,
+            episode=Unbounded(shape=(b,), dtype=torch.long),
+            step=Unbounded(shape=(b,), dtype=torch.long),
+            shape=(b,),
+        )
+        if self.n_obstacles:
+            obs["obstacles"] = C(
+                vertices=Unbounded(shape=(b, self.n_obstacles, self.obstacle_vertices, 2)), shape=(b,)
+            )
+        self.observation_spec = obs
+        low = torch.tensor([lim.v_min_mps, -lim.w_max_radps]).expand(*bn, 2)
+        high = torch.tensor([lim.v_max_mps, lim.w_max_radps]).expand(*bn, 2)
+        self.action_spec = C(
+            agents=C(action=Bounded(low, high, shape=(*bn, 2)), shape=bn), shape=(b,)
+        )
+        self.reward_spec = C(agents=C(reward=u(1), shape=bn), shape=(b,))
+        wflag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool)  # noqa: E731
+        self.done_spec = C(
+            done=wflag(), terminated=wflag(), truncated=wflag(),
+            agents=C(done=flag(), terminated=flag(), truncated=flag(), shape=bn),
+            shape=(b,),
+        )
+
+    def _set_seed(self, seed: int | None):
+        self.seed = int(seed or 0)
+        self._next_episode = 0
+
+    # ------------------------------------------------------------------ layouts
+    def _write_layout(self, bi: int, layout: Layout):
+        n = self.n_robots
+        self._state[bi] = torch.as_tensor(layout.starts)
+        self._goal[bi] = torch.as_tensor(layout.goals)
+        self._start[bi] = torch.as_tensor(layout.starts[:, :2])
+        self._foot[bi] = torch.as_tensor(pad_polygons(layout.footprints, self.max_vertices))
+        if self.n_obstacles:
+            self._obstacles[bi] = torch.as_tensor(pad_polygons(layout.obstacles, self.obstacle_vertices))
+        self._vel[bi] = 0.0
+        self._arrived[bi] = False
+        self._collided[bi] = False
+        self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
+        self._robot_steps[bi] = 0
+        self._world_steps[bi] = 0
+        for key, val in self.stats.items():
+            val[bi] = -1 if key == "arrive_step" else 0
+        self.stats["spawned"][bi] = n
+
+    def _new_world(self, bi: int, episode: int):
+        self._episode[bi] = episode
+        rng = np.random.default_rng([self.seed, episode])
+        layout = self._custom or sample_layout(self.scenario, self.n_robots, rng, self.world)
+        self._respawn_rng[bi] = np.random.default_rng([self.seed, episode, 1])
+        self._write_layout(bi, layout)
+
+    def _respawn(self, bi: int, robots: torch.Tensor):
+        """Training: redraw footprint, start and goal of ``robots`` (indices) in world ``bi``."""
+        rng = self._respawn_rng[bi]
+        cfg = self.world
+        world_v = to_world(self._foot[bi], self._state[bi]).numpy()
+        obstacles = [o for o in self._obstacles[bi].numpy()]
+        for i in robots.tolist():
+            placer = _Placer(cfg, obstacles)
+            for j in range(self.n_robots):
+                if j != i:
+                    placer.start_polys.append(polygons_from_vertices(world_v[j][None])[0])
+                    placer.goal_discs.append((self._goal[bi, j].numpy(), float(self._foot[bi, j].norm(dim=-1).max())))
+            for _ in range(cfg.max_tries * 4):
+                foot = random_polygon(rng, cfg.vertices_range, cfg.radius_range_m, cfg.irregularity_range)
+                s_xy = rng.uniform(cfg.margin_m, cfg.size_m - cfg.margin_m, 2)
+                goal = rng.uniform(cfg.margin_m, cfg.size_m - cfg.margin_m, 2)
+                pose = np.array([s_xy[0], s_xy[1], _heading(s_xy, goal)])
+                if placer.fits(foot, pose, goal):
+                    break
+            else:
+                raise ValueError(f"training respawn: no free place for robot {i} in world {bi} "
+                                 f"after {cfg.max_tries * 4} tries")
+            self._state[bi, i] = torch.as_tensor(pose)
+            self._goal[bi, i] = torch.as_tensor(goal)
+            self._start[bi, i] = torch.as_tensor(s_xy)
+            self._foot[bi, i] = torch.as_tensor(pad_polygons([foot], self.max_vertices)[0])
+            world_v[i] = to_world(self._foot[bi, i], self._state[bi, i]).numpy()
+            self._vel[bi, i] = 0.0
+            self._collided[bi, i] = False
+            self._arrived[bi, i] = False
+            self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
+            self._robot_steps[bi, i] = 0
+            self.stats["spawned"][bi] += 1
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        b = self.batch_size[0]
+        world_mask = torch.ones(b, dtype=torch.bool)
+        robot_mask = torch.zeros(b, self.n_robots, dtype=torch.bool)
+        episodes = None
+        if tensordict is not None:
+            if "_reset" in tensordict.keys():
+                world_mask = tensordict.get("_reset").reshape(b).clone()
+            elif K.RESET in tensordict.keys(True):
+                world_mask = torch.zeros(b, dtype=torch.bool)
+            if K.RESET in tensordict.keys(True):
+                robot_mask = tensordict.get(K.RESET).reshape(b, self.n_robots)
+            if "episode" in tensordict.keys() and "_reset" not in tensordict.keys() and K.RESET not in tensordict.keys(True):
+                episodes = tensordict.get("episode")
+        for bi in world_mask.nonzero()[:, 0].tolist():
+            if episodes is not None:
+                ep = int(episodes[bi])
+            else:
+                ep = self._next_episode
+                self._next_episode += 1
+            self._new_world(bi, ep)
+        if self.mode == "training":
+            timed_out = self._robot_steps >= self.world.max_steps
+            respawn = robot_mask & ~world_mask[:, None] & (self._collided | (timed_out & ~self._arrived))
+            for bi in respawn.any(1).nonzero()[:, 0].tolist():
+                self._respawn(bi, respawn[bi].nonzero()[:, 0])
+        self._obstacle_geoms = (
+            polygons_from_vertices(self._obstacles.numpy()) if self.n_obstacles else None
+        )
+        out = self._observe()
+        zeros = torch.zeros(b, self.n_robots, 1, dtype=torch.bool)
+        if self.mode == "training":
+            for key in (K.DONE, K.TERMINATED, K.TRUNCATED):
+                out.set(key, zeros.clone())
+            for key in ("done", "terminated", "truncated"):
+                out.set(key, torch.zeros(b, 1, dtype=torch.bool))
+        else:
+            fin = (self._arrived | self._collided)[..., None]
+            out.set(K.DONE, fin.clone())
+            out.set(K.TERMINATED, fin.clone())
+            out.set(K.TRUNCATED, zeros.clone())
+            wdone = self._world_done()[:, None]
+            out.set("done", wdone.clone())
+            out.set("terminated", wdone.clone())
+            out.set("truncated", torch.zeros(b, 1, dtype=torch.bool))
+        return out
+
+    def _world_done(self) -> torch.Tensor:
+        finished = (self._arrived | self._collided).all(1)
+        return finished | (self._world_steps >= self.world.max_steps)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lim, rc = self.limits, self.reward_cfg
+        b, n = self.batch_size[0], self.n_robots
+        action = tensordict.get(K.ACTION).to(torch.float64).reshape(b, n, 2)
+        active = ~(self._arrived | self._collided)
+        bad = ~torch.isfinite(action).all(-1) & active
+        if bad.any():
+            where = [tuple(x) for x in bad.nonzero().tolist()]
+            raise ValueError(f"agents.action is not finite for (world, robot) {where[:10]}")
+        if K.MPC_PARAMS in tensordict.keys(True):
+            p = tensordict.get(K.MPC_PARAMS).to(torch.float64).reshape(b, n, 3)
+            lo = torch.tensor(self.param_space.low, dtype=torch.float64)
+            hi = torch.tensor(self.param_space.high, dtype=torch.float64)
+            self._params = torch.where(torch.isfinite(p), p, self._params).clamp(lo, hi)
+        u = torch.nan_to_num(action)
+        v = u[..., 0].clamp(lim.v_min_mps, lim.v_max_mps)
+        w = u[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)
+        v = torch.minimum(torch.maximum(v, self._vel[..., 0] - lim.dv_max_mps), self._vel[..., 0] + lim.dv_max_mps)
+        w = torch.minimum(torch.maximum(w, self._vel[..., 1] - lim.dw_max_radps), self._vel[..., 1] + lim.dw_max_radps)
+        v = torch.where(active, v, torch.zeros_like(v))
+        w = torch.where(active, w, torch.zeros_like(w))
+        th = self._state[..., 2]
+        dt = lim.dt_s
+        self._state = self._state + torch.stack(
+            [dt * v * torch.cos(th), dt * v * torch.sin(th), dt * w], -1
+        )
+        self._vel = torch.stack([v, w], -1)
+        self._world_steps += 1
+        self._robot_steps += active.long()
+        st = self.stats
+        st["path_m"] += v.abs() * dt * active
+        st["speed_sum"] += v.abs() * active
+        st["active_frames"] += active.long()
+
+        world_v = to_world(self._foot, self._state)
+        nearest, contact = self._nearest(world_v)
+        new_col = contact & active
+        at_goal = (self._state[..., :2] - self._goal).norm(dim=-1) < self.world.goal_tolerance_m
+        new_arr = at_goal & active & ~new_col
+        self._collided |= new_col
+        self._arrived |= new_arr
+        stopped = self._arrived | self._collided
+        self._vel = torch.where(stopped[..., None], torch.zeros_like(self._vel), self._vel)
+        st["arrive_step"] = torch.where(new_arr & (st["arrive_step"] < 0), self._world_steps[:, None],
+                                        st["arrive_step"])
+        st["collision"] |= new_col.any(1)
+        st["arrivals"] += new_arr.sum(1)
+        st["collisions"] += new_col.sum(1)
+
+        d_safe = self._params[..., 2]
+        d_near = nearest.clamp_max(1e6)
+        ratio = torch.log(d_safe / d_near.clamp_min(rc.eps_d_m)) / math.log(rc.d_safe_max_m / rc.d_safe_min_m)
+        l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
+        reward = (rc.arrival * new_arr - rc.collision * new_col - rc.step * active
+                  - rc.safe * l_safe * active)
+
+        out = self._observe(world_v=world_v, nearest=nearest)
+        out.set(K.REWARD, reward[..., None].float())
+        if self.mode == "training":
+            timeout = active & ~stopped & (self._robot_steps >= self.world.max_steps)
+            st["timeouts"] += timeout.sum(1)
+            term = (new_arr | new_col)[..., None]
+            trunc = timeout[..., None]
+            out.set(K.TERMINATED, term)
+            out.set(K.TRUNCATED, trunc)
+            out.set(K.DONE, term | trunc)
+            all_arr = self._arrived.all(1, keepdim=True)
+            wtrunc = (self._world_steps >= self.world.world_max_steps)[:, None] & ~all_arr
+            out.set("terminated", all_arr)
+            out.set("truncated", wtrunc)
+            out.set("done", all_arr | wtrunc)
+        else:
+            fin = stopped[..., None]
+            out.set(K.TERMINATED, fin.clone())
+            out.set(K.TRUNCATED, torch.zeros_like(fin))
+            out.set(K.DONE, fin.clone())
+            finished = stopped.all(1, keepdim=True)
+            limit = (self._world_steps >= self.world.max_steps)[:, None]
+            out.set("terminated", finished)
+            out.set("truncated", limit & ~finished)
+            out.set("done", finished | limit)
+        return out
+
+    # ------------------------------------------------------------------ observations
+    def _all_world_vertices(self, world_v: torch.Tensor) -> torch.Tensor:
+        if not self.n_obstacles:
+            return world_v
+        v, w = world_v.shape[-2], self.obstacle_vertices
+        width = max(v, w)
+        pad = lambda x: torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)  # noqa: E731
+        return torch.cat([pad(world_v), pad(self._obstacles)], 1)
+
+    def _nearest(self, world_v: torch.Tensor):
+        geoms = polygons_from_vertices(world_v.numpy())
+        if self.n_obstacles:
+            geoms = np.concatenate([geoms, self._obstacle_geoms], 1)
+        return nearest_and_contact(self._all_world_vertices(world_v), geoms, self.n_robots)
+
+    def nominal(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current states propagated with the last applied control; stopped robots stay still.
+
+        Returns:
+            states ``(B, N, T+1, 3)`` and controls ``(B, N, T, 2)`` (float64).
+        """
+        t, dt = self.formulation.horizon, self.limits.dt_s
+        active = ~(self._arrived | self._collided)
+        u = torch.where(active[..., None], self._vel, torch.zeros_like(self._vel))
+        s = [self._state]
+        for _ in range(t):
+            x = s[-1]
+            s.append(x + torch.stack([dt * u[..., 0] * torch.cos(x[..., 2]),
+                                      dt * u[..., 0] * torch.sin(x[..., 2]), dt * u[..., 1]], -1))
+        return torch.stack(s, 2), u[:, :, None].expand(-1, -1, t, -1).clone()
+
+    def reference(self, gsf=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Path-tracking reference for k = 1..T (states) and k = 0..T−1 (controls), SPEC §4.
+
+        ``Formulation.reference == "path"``: points advance v_ref·Δt per step along the start→goal
+        line from the robot's projection, clipped at the goal; θ_ref = path heading.
+        ``"goal"``: the same along the line from the current position to the goal (θ_ref = bearing).
+        ``ref_taper_m`` scales v_ref linearly down to 0 within that distance of the goal. θ_ref is
+        unwrapped to the robot's heading; v_ref,k is the reference's own advance over step k.
+
+        Returns:
+            states ``(B, N, T, 3)`` and controls ``(B, N, T, 2)`` (float64).
+        """
+        f, lim = self.formulation, self.limits
+        t, dt = f.horizon, lim.dt_s
+        pos, th = self._state[..., :2], self._state[..., 2]
+        if f.reference == "path":
+            origin = self._start
+            seg = self._goal - origin
+            length = seg.norm(dim=-1)
+            direction = seg / length.clamp_min(1e-9)[..., None]
+            s0 = ((pos - origin) * direction).sum(-1).clamp(min=0.0)
+            s0 = torch.minimum(s0, length)
+        else:
+            origin = pos
+            seg = self._goal - pos
+            length = seg.norm(dim=-1)
+            direction = seg / length.clamp_min(1e-9)[..., None]
+            s0 = torch.zeros_like(length)
+        remaining = (length - s0).clamp(min=0.0)
+        v_ref = torch.full_like(length, lim.v_ref_mps)
+        if f.ref_taper_m > 0:
+            v_ref = v_ref * (remaining / f.ref_taper_m).clamp(max=1.0)
+        ks = torch.arange(0, t + 1, dtype=torch.float64)
+        s = torch.minimum(s0[..., None] + ks * v_ref[..., None] * dt, length[..., None])  # (B,N,T+1)
+        pts = origin[..., None, :] + s[..., None] * direction[..., None, :]
+        heading = torch.atan2(direction[..., 1], direction[..., 0])
+        heading = torch.where(length > 1e-9, heading, th)
+        if f.avoid_turn_rad > 0 and gsf is not None:
+            heading = heading - f.avoid_turn_rad * self._moving_neighbor_ahead(gsf)
+        theta_ref = th + wrap_angle(heading - th)
+        states = torch.cat([pts[..., 1:, :], theta_ref[..., None, None].expand(-1, -1, t, 1)], -1)
+        v_k = (s[..., 1:] - s[..., :-1]) / dt
+        controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
+        return states, controls
+
+    def _moving_neighbor_ahead(self, gsf) -> torch.Tensor:
+        """``(B, N)`` 1.0 where a moving robot neighbour is within range and in front."""
+        b, n = self.batch_size[0], self.n_robots
+        is_robot = (gsf.neighbor >= 0) & (gsf.neighbor < n)
+        idx = gsf.neighbor.clamp(0, n - 1)  # (B, N, K)
+        active = ~(self._arrived | self._collided)
+        moving = torch.gather(active[:, None, :].expand(b, n, n), 2, idx)
+        pos = self._state[..., :2]
+        nbr_pos = torch.gather(pos[:, None].expand(b, n, n, 2), 2, idx[..., None].expand(-1, -1, -1, 2))
+        head = torch.stack([torch.cos(self._state[..., 2]), torch.sin(self._state[..., 2])], -1)
+        ahead = ((nbr_pos - pos[:, :, None]) * head[:, :, None]).sum(-1) > 0
+        close = gsf.distance[..., 0] < self.formulation.avoid_turn_range_m
+        return (is_robot & moving & close & ahead).any(-1).double()
+
+    def _observe(self, world_v=None, nearest=None) -> TensorDictBase:
+        b, n = self.batch_size[0], self.n_robots
+        f = self.formulation
+        if world_v is None:
+            world_v = to_world(self._foot, self._state)
+        if nearest is None:
+            nearest, _ = self._nearest(world_v)
+        nom_s, nom_u = self.nominal()
+        active = ~(self._arrived | self._collided)
+        robot_world = to_world(self._foot[:, :, None], nom_s)
+        gsf = compute_gsf(robot_world, self._foot, nom_s,
+                          self._obstacles if self.n_obstacles else None, active,
+                          n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
+                          obstacle_geoms=self._obstacle_geoms)
+        ref_s, ref_u = self.reference(gsf)
+        f32 = lambda x: x.to(torch.float32)  # noqa: E731
+        obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
+        obs_self = torch.cat([self._vel[..., :1], self._params], -1)
+        agents = {
+            "state": f32(self._state), "velocity": f32(self._vel), "goal": f32(self._goal),
+            "start": f32(self._start), "footprint": f32(self._foot),
+            "arrived": self._arrived[..., None].clone(), "collided": self._collided[..., None].clone(),
+            "active": active[..., None], "nearest_distance": f32(nearest.clamp_max(1e3)[..., None]),
+            "nominal": {"states": f32(nom_s), "controls": f32(nom_u)},
+            "reference": {"states": f32(ref_s), "controls": f32(ref_u)},
+            "gsf": {"neighbor": gsf.neighbor, "direction": f32(gsf.direction),
+                    "distance": f32(gsf.distance)},
+            "observation": {"gsf": f32(obs_gsf), "self": f32(obs_self)},
+            "mpc_params": f32(self._params),
+        }
+        data = {"agents": TensorDict(agents, batch_size=[b, n]),
+                "episode": self._episode.clone(), "step": self._world_steps.clone()}
+        if self.n_obstacles:
+            data["obstacles"] = TensorDict({"vertices": f32(self._obstacles)}, batch_size=[b])
+        return TensorDict(data, batch_size=[b], device=self.device)
