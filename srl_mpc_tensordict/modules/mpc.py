@@ -1,0 +1,601 @@
+"""HOCBF-MPC (paper Q2, SPEC §4) as a batched, differentiable TensorDict module.
+
+The local problem of paper eq. ``cbf_optimization_problem`` is solved for every robot at once by one
+``cvxpylayers.torch.CvxpyLayer``. The problem handed to the solver is kept tiny:
+
+* the states are condensed out: with the kinematics linearised around the nominal trajectory
+  (paper eq. ``app_diff_drive``), every predicted state is affine in the stacked controls
+  ``u = [v_0, ω_0, …, v_{T-1}, ω_{T-1}]``; those affine maps are built in (differentiable) torch;
+* the tracking cost (paper eq. ``cost``) becomes ``‖M u + m‖²``; by default ``M`` (5T × 2T) is
+  reduced to its square QR factor ``R`` (2T × 2T, ``m → Qᵀm``), which leaves the minimiser unchanged;
+* every HOCBF residual η (paper eq. ``hocbf_gamma``) with the geometry fixed by the GSFs is affine in
+  ``u`` too, ``η = G u + h``; the penalty ``(ρ/2) Σ neg(η)²`` is written with slacks ``e ≥ 0``,
+  ``e ≥ −η`` and ``(ρ/2) Σ e²``, so the problem stays a convex QP.
+
+All parameter products (weights × matrices) are formed in torch, so the cvxpy problem is DPP with
+parameters ``M, m, u_prev, G, h`` only.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cvxpy as cp
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from srl_mpc_tensordict import keys
+from srl_mpc_tensordict.config import Formulation, RobotLimits
+
+__all__ = [
+    "SOLVERS",
+    "DEFAULT_SOLVER",
+    "SRLMPCModule",
+    "hocbf_residual",
+    "safety_affine",
+    "linearize_unicycle",
+    "condense",
+    "unicycle_rollout",
+    "brake_controls",
+]
+
+# Solver backends, all through cvxpylayers. ``solver`` is the CvxpyLayer ``solver`` argument (None =
+# diffcp), ``args`` the default ``solver_args`` (merged with the user's).
+# Why the tight tolerances: with ω unweighted (Formulation().omega_weight_scale = 0) ω is charged only
+# through w_θ = 0.01 and the positions, so the cost is very flat along ω (Hessian eigenvalue ~1e-4).
+# A solution within ε of the optimal cost can be off by sqrt(ε / 1e-4) in ω: the solvers' default
+# tolerances (1e-8 gap, SCS 1e-4) leave ω off by up to 1e-2; these settings meet 1e-4.
+_TIGHT_IPM = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
+SOLVERS: dict[str, dict] = {
+    # The paper's setting. Anderson acceleration off: at eps 1e-9 it stalls on some instances.
+    "scs": {"solver": None, "args": {"solve_method": "SCS", "eps_abs": 1e-9, "eps_rel": 1e-9,
+                                     "max_iters": 100000, "acceleration_lookback": 0}},
+    # Iterative refinement to 1e-15: without it Clarabel's regularisation caps ω accuracy ~2e-4.
+    "clarabel": {"solver": None, "args": {"solve_method": "Clarabel", **_TIGHT_IPM,
+                                          "iterative_refinement_reltol": 1e-15,
+                                          "iterative_refinement_abstol": 1e-15}},
+    # moreau's default "auto" dispatch is ~3x slower than its interior-point method on these QPs.
+    "moreau": {"solver": "MOREAU", "args": {"solver": "ipm", "ipm_settings": _TIGHT_IPM}},
+}
+DEFAULT_SOLVER = "moreau"
+
+# Tolerance on the solver's bound satisfaction before a solution is rejected [same unit as u].
+_BOUND_TOL = 1e-3
+_COST_FACTORS = ("qr", "full")
+
+
+def hocbf_residual(H: torch.Tensor, gamma: float, H_c: int) -> torch.Tensor:
+    """Discrete HOCBF residual of paper eq. ``hocbf_gamma`` along the last dim.
+
+    η_k = H_{k+2} − 2(1−γ) H_{k+1} + (1−γ)² H_k for k = 1..H_c.
+
+    Args:
+        H: (..., T) barrier values H_1..H_T (index 0 holds k = 1).
+        gamma: γ in (0, 1].
+        H_c: HOCBF horizon, 1 <= H_c <= T − 2.
+
+    Returns:
+        (..., H_c) residuals η_1..η_{H_c}.
+    """
+    T = H.shape[-1]
+    if not 1 <= H_c <= T - 2:
+        raise ValueError(f"hocbf_residual: H_c={H_c} must be in [1, T-2={T - 2}] for H of shape "
+                         f"{tuple(H.shape)}")
+    a = 1.0 - gamma
+    return H[..., 2:H_c + 2] - 2.0 * a * H[..., 1:H_c + 1] + a * a * H[..., 0:H_c]
+
+
+def safety_affine(
+    pos_lin: torch.Tensor,
+    pos_const: torch.Tensor,
+    nominal_pos: torch.Tensor,
+    direction: torch.Tensor,
+    distance: torch.Tensor,
+    d_safe: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed-geometry barrier H_j,k = d̄_j,k + μ̄_j,kᵀ(p_k − p̄_k) − d_safe as an affine map of u.
+
+    Args:
+        pos_lin: (B, T, 2, n_u) linear part of the predicted positions p_1..p_T.
+        pos_const: (B, T, 2) constant part of p_1..p_T [m].
+        nominal_pos: (B, T, 2) nominal positions p̄_1..p̄_T [m].
+        direction: (B, J, T, 2) unit μ̄ (neighbour → ego) at k = 1..T.
+        distance: (B, J, T) d̄ at k = 1..T [m].
+        d_safe: (B,) safety margin [m].
+
+    Returns:
+        ``(H_lin, H_const)`` of shapes (B, J, T, n_u) and (B, J, T): H = H_lin @ u + H_const [m].
+    """
+    H_lin = torch.einsum("bjtc,btcn->bjtn", direction, pos_lin)
+    H_const = (
+        distance
+        + (direction * (pos_const - nominal_pos).unsqueeze(1)).sum(-1)
+        - d_safe[:, None, None]
+    )
+    return H_lin, H_const
+
+
+def unicycle_step(s: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+    """One step of paper eq. ``app_diff_drive``. s: (..., 3) [m, m, rad]; u: (..., 2) [m/s, rad/s]."""
+    th = s[..., 2]
+    return torch.stack(
+        (s[..., 0] + dt * u[..., 0] * torch.cos(th), s[..., 1] + dt * u[..., 0] * torch.sin(th),
+         th + dt * u[..., 1]),
+        dim=-1,
+    )
+
+
+def unicycle_rollout(s0: torch.Tensor, U: torch.Tensor, dt: float) -> torch.Tensor:
+    """Nonlinear rollout. s0: (..., 3); U: (..., T, 2). Returns (..., T+1, 3) states s_0..s_T."""
+    states = [s0]
+    for k in range(U.shape[-2]):
+        states.append(unicycle_step(states[-1], U[..., k, :], dt))
+    return torch.stack(states, dim=-2)
+
+
+def linearize_unicycle(
+    nominal_states: torch.Tensor, nominal_controls: torch.Tensor, dt: float, speed_floor: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Affine model s_{k+1} = A_k s_k + B_k u_k + c_k around the nominal (s̄_k, ū_k), k = 0..T−1.
+
+    The model is exact at the nominal (s_{k+1} = f(s̄_k, ū_k) there). With ``speed_floor > 0`` the
+    heading Jacobian of a robot with |v̄_k| < floor uses v̄ = ±floor (sign of v̄, + when 0), so that a
+    stopped robot's steering still moves its predicted position.
+
+    Args:
+        nominal_states: (B, T+1, 3) s̄_0..s̄_T (only s̄_0..s̄_{T−1} are used).
+        nominal_controls: (B, T, 2) ū_0..ū_{T−1}.
+        dt: step [s].
+        speed_floor: [m/s], 0 = plain linearisation.
+
+    Returns:
+        A (B, T, 3, 3), B (B, T, 3, 2), c (B, T, 3).
+    """
+    sb = nominal_states[:, :-1]
+    ub = nominal_controls
+    th = sb[..., 2]
+    cos, sin = torch.cos(th), torch.sin(th)
+    v_jac = ub[..., 0]
+    if speed_floor > 0:
+        sign = torch.where(v_jac < 0, -1.0, 1.0).to(v_jac)
+        v_jac = torch.where(v_jac.abs() < speed_floor, sign * speed_floor, v_jac)
+    Bsz, T = th.shape
+    A = torch.eye(3, dtype=th.dtype, device=th.device).expand(Bsz, T, 3, 3).clone()
+    A[..., 0, 2] = -dt * v_jac * sin
+    A[..., 1, 2] = dt * v_jac * cos
+    Bm = torch.zeros(Bsz, T, 3, 2, dtype=th.dtype, device=th.device)
+    Bm[..., 0, 0] = dt * cos
+    Bm[..., 1, 0] = dt * sin
+    Bm[..., 2, 1] = dt
+    f = unicycle_step(sb, ub, dt)
+    c = f - (A @ sb.unsqueeze(-1)).squeeze(-1) - (Bm @ ub.unsqueeze(-1)).squeeze(-1)
+    return A, Bm, c
+
+
+def condense(
+    s0: torch.Tensor, A: torch.Tensor, B: torch.Tensor, c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Predicted states s_1..s_T as affine maps of the stacked controls u = [u_0; …; u_{T−1}].
+
+    Args:
+        s0: (B, 3) current state; A (B, T, 3, 3), B (B, T, 3, 2), c (B, T, 3) from
+            :func:`linearize_unicycle`.
+
+    Returns:
+        ``(S_lin, S_const)``, shapes (B, T, 3, 2T) and (B, T, 3): s_k = S_lin[:, k−1] @ u + S_const.
+    """
+    Bsz, T = A.shape[:2]
+    lin = torch.zeros(Bsz, 3, 2 * T, dtype=A.dtype, device=A.device)
+    const = s0
+    lins, consts = [], []
+    for k in range(T):
+        lin = A[:, k] @ lin
+        # u_k enters s_{k+1} through B_k only: columns 2k, 2k+1 of the stacked controls.
+        lin = torch.cat((lin[..., : 2 * k], lin[..., 2 * k: 2 * k + 2] + B[:, k],
+                         lin[..., 2 * k + 2:]), dim=-1)
+        const = (A[:, k] @ const.unsqueeze(-1)).squeeze(-1) + c[:, k]
+        lins.append(lin)
+        consts.append(const)
+    return torch.stack(lins, 1), torch.stack(consts, 1)
+
+
+def brake_controls(last_control: torch.Tensor, limits: RobotLimits, horizon: int) -> torch.Tensor:
+    """Fallback plan: v and ω move toward 0 by at most dv_max / dw_max per step.
+
+    Args:
+        last_control: (..., 2) last applied [v, ω]; non-finite entries are read as 0.
+        limits: robot limits.
+        horizon: T.
+
+    Returns:
+        (..., T, 2) braking controls, clipped to the input bounds.
+    """
+    u = torch.nan_to_num(last_control, nan=0.0, posinf=0.0, neginf=0.0)
+    step = torch.tensor([limits.dv_max_mps, limits.dw_max_radps], dtype=u.dtype, device=u.device)
+    out = []
+    for _ in range(horizon):
+        u = u - torch.maximum(torch.minimum(u, step), -step)
+        out.append(_clip_controls(u, limits))
+    return torch.stack(out, dim=-2)
+
+
+def _clip_controls(u: torch.Tensor, limits: RobotLimits) -> torch.Tensor:
+    return torch.stack(
+        (u[..., 0].clamp(limits.v_min_mps, limits.v_max_mps),
+         u[..., 1].clamp(-limits.w_max_radps, limits.w_max_radps)),
+        dim=-1,
+    )
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def _unwrap_sequence(theta0: torch.Tensor, seq: torch.Tensor) -> torch.Tensor:
+    """Unwrap seq (B, T) so seq[0] is within π of theta0 (B,) and each next within π of the last."""
+    out, prev = [], theta0
+    for k in range(seq.shape[-1]):
+        prev = prev + _wrap(seq[:, k] - prev)
+        out.append(prev)
+    return torch.stack(out, -1)
+
+
+@dataclass
+class _Inputs:
+    state: torch.Tensor
+    velocity: torch.Tensor
+    nominal_states: torch.Tensor
+    nominal_controls: torch.Tensor
+    reference_states: torch.Tensor
+    reference_controls: torch.Tensor
+    neighbor: torch.Tensor
+    direction: torch.Tensor
+    distance: torch.Tensor
+    params: torch.Tensor
+
+    def select(self, idx: torch.Tensor) -> _Inputs:
+        return _Inputs(**{f: getattr(self, f)[idx] for f in self.__dataclass_fields__})
+
+
+class SRLMPCModule(TensorDictModuleBase):
+    """SRL-MPC's local HOCBF-MPC (paper Q2, SPEC §4) for a batch of robots.
+
+    Keys (group ``"agents"``, leading dims ``(*batch)`` = ``(*env_batch, n_robots)``; any number of
+    leading dims, flattened to one batched solve and reshaped back):
+
+    Reads:
+        ``("agents","state")`` (*batch, 3): current x, y [m], θ [rad] (= s_0).
+        ``("agents","velocity")`` (*batch, 2): last applied v [m/s], ω [rad/s] (= u_{−1}).
+        ``("agents","nominal","states")`` (*batch, T+1, 3), ``("agents","nominal","controls")``
+            (*batch, T, 2): linearisation point; nominal positions p̄_1..p̄_T enter H.
+        ``("agents","reference","states")`` (*batch, T, 3): p_ref, θ_ref for k = 1..T (θ_ref is
+            unwrapped here relative to the robot's heading, step by step).
+        ``("agents","reference","controls")`` (*batch, T, 2): U_ref for k = 0..T−1.
+        ``("agents","gsf","neighbor")`` (*batch, K) int64, −1 = padding (term inactive).
+        ``("agents","gsf","direction")`` (*batch, K, T, 2): unit μ̄ neighbour → ego, k = 1..T.
+        ``("agents","gsf","distance")`` (*batch, K, T): d̄ [m], k = 1..T. The first ``n_cbf``
+            neighbours (closest first) get safety terms.
+        ``("agents","mpc_params")`` (*batch, 3): λ = [w_p, w_u, d_safe [m]].
+        ``("agents","arrived")``, ``("agents","collided")`` (*batch, 1) bool, optional: a robot with
+            either set is not solved (zero action, plan = hold, status 0).
+
+    Writes:
+        ``("agents","action")`` (*batch, 2): first planned control [v, ω], clipped to ``limits``.
+        ``("agents","plan","states")`` (*batch, T+1, 3): nonlinear unicycle rollout of the planned
+            controls from the current state (not the linear prediction).
+        ``("agents","plan","controls")`` (*batch, T, 2): planned U.
+        ``("agents","mpc_status")`` (*batch, 1) int64: 0 solved (or skipped), 1 fallback (solver
+            failure, non-finite input/output, infeasible increment bounds); a fallback robot brakes.
+
+    Outputs keep the dtype and device of ``("agents","state")``; the QP runs in float64 on CPU.
+    Gradients of the outputs flow to ``mpc_params``, the GSFs, reference and state through
+    cvxpylayers' implicit differentiation.
+
+    Args:
+        formulation: QP choices (horizon, n_cbf, H_c, γ, ρ, penalty, ...); default ``Formulation()``.
+        limits: robot limits and Δt; default ``RobotLimits()``.
+        solver: ``"moreau"`` (default, fastest that passes the accuracy tests), ``"clarabel"``
+            (diffcp + Clarabel) or ``"scs"`` (diffcp + SCS, the paper's).
+        solver_args: extra solver options merged over the backend defaults (e.g. ``{"eps_abs":
+            1e-9}`` for SCS, ``{"mode": "dense"}`` for exact diffcp gradients).
+        cost_factor: ``"qr"`` (cost factor reduced to its 2T × 2T QR factor) or ``"full"``
+            (5T × 2T); both give the same minimiser.
+    """
+
+    def __init__(
+        self,
+        formulation: Formulation | None = None,
+        limits: RobotLimits | None = None,
+        solver: str = DEFAULT_SOLVER,
+        solver_args: dict | None = None,
+        *,
+        cost_factor: str = "qr",
+    ):
+        super().__init__()
+        self.formulation = formulation if formulation is not None else Formulation()
+        self.limits = limits if limits is not None else RobotLimits()
+        if solver not in SOLVERS:
+            raise ValueError(f"SRLMPCModule: solver={solver!r} is unknown; allowed: {list(SOLVERS)}")
+        if cost_factor not in _COST_FACTORS:
+            raise ValueError(
+                f"SRLMPCModule: cost_factor={cost_factor!r} is unknown; allowed: {_COST_FACTORS}"
+            )
+        self.solver = solver
+        self.cost_factor = cost_factor
+        self.solver_args = {**SOLVERS[solver]["args"], **(solver_args or {})}
+        self.in_keys = [
+            keys.STATE, keys.VELOCITY, keys.NOMINAL_STATES, keys.NOMINAL_CONTROLS,
+            keys.REFERENCE_STATES, keys.REFERENCE_CONTROLS, keys.GSF_NEIGHBOR, keys.GSF_DIRECTION,
+            keys.GSF_DISTANCE, keys.MPC_PARAMS,
+        ]
+        self.out_keys = [keys.ACTION, keys.PLAN_STATES, keys.PLAN_CONTROLS, keys.MPC_STATUS]
+        self._layer = self._build_layer()
+
+    # ------------------------------------------------------------------ problem
+    @property
+    def n_safety(self) -> int:
+        """Number of penalised residuals per robot (slack count)."""
+        f = self.formulation
+        if f.penalty == "hocbf":
+            return f.n_cbf * f.hocbf_horizon
+        if f.penalty == "distance":
+            return f.n_cbf * f.horizon
+        return 0
+
+    def _build_layer(self):
+        from cvxpylayers.torch import CvxpyLayer
+
+        # A fresh cp.Problem per layer: two layers sharing one problem return wrong solutions.
+        f, lim = self.formulation, self.limits
+        T, n_u = f.horizon, 2 * f.horizon
+        n_r = n_u if self.cost_factor == "qr" else 5 * T
+        u = cp.Variable(n_u, name="u")
+        M = cp.Parameter((n_r, n_u), name="M")
+        m = cp.Parameter(n_r, name="m")
+        u_prev = cp.Parameter(2, name="u_prev")
+        v, w = u[0::2], u[1::2]
+        cons = [v >= lim.v_min_mps, v <= lim.v_max_mps, w >= -lim.w_max_radps,
+                w <= lim.w_max_radps]
+        if f.increment_limits:
+            du = cp.hstack([u[0:2] - u_prev, u[2:] - u[:-2]])
+            dv, dw = du[0::2], du[1::2]
+            cons += [cp.abs(dv) <= lim.dv_max_mps, cp.abs(dw) <= lim.dw_max_radps]
+        objective = cp.sum_squares(M @ u + m)
+        params, variables = [M, m, u_prev], [u]
+        n_e = self.n_safety
+        if n_e:
+            e = cp.Variable(n_e, name="e")
+            G = cp.Parameter((n_e, n_u), name="G")
+            h = cp.Parameter(n_e, name="h")
+            cons += [e >= 0, e >= -(G @ u + h)]
+            objective = objective + (f.rho_obs / 2.0) * cp.sum_squares(e)
+            params += [G, h]
+            variables.append(e)
+        problem = cp.Problem(cp.Minimize(objective), cons)
+        if not problem.is_dpp():
+            raise RuntimeError("SRLMPCModule: the QP is not DPP (internal error)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            # Options go in at construction too: moreau reads them when it builds its solver.
+            layer = CvxpyLayer(problem, parameters=params, variables=variables,
+                               solver=SOLVERS[self.solver]["solver"], solver_args=self.solver_args)
+        return layer
+
+    def qp_parameters(self, x: _Inputs) -> tuple[torch.Tensor, ...]:
+        """Differentiable QP data ``(M, m, u_prev, G, h)`` for flattened inputs (B, ...) (float64)."""
+        f, lim = self.formulation, self.limits
+        T = f.horizon
+        s0 = x.state
+        th0 = s0[:, 2]
+        nom_s = torch.cat((x.nominal_states[..., :2],
+                           _unwrap_sequence(th0, x.nominal_states[..., 2]).unsqueeze(-1)), -1)
+        A, Bm, c = linearize_unicycle(nom_s, x.nominal_controls, lim.dt_s, f.lin_speed_floor_mps)
+        S_lin, S_const = condense(s0, A, Bm, c)
+        th_ref = _unwrap_sequence(th0, x.reference_states[..., 2])
+        w_p, w_u, d_safe = x.params.unbind(-1)
+        sq_wp = w_p.clamp_min(1e-12).sqrt()
+        sq_wu = w_u.clamp_min(1e-12).sqrt()
+        sq_wth = math.sqrt(f.w_theta)
+        Bsz, n_u = s0.shape[0], 2 * T
+        pos_lin = S_lin[:, :, :2]
+        M_pos = sq_wp[:, None, None] * pos_lin.reshape(Bsz, 2 * T, n_u)
+        m_pos = sq_wp[:, None] * (S_const[..., :2] - x.reference_states[..., :2]).reshape(Bsz, -1)
+        M_th = sq_wth * S_lin[:, :, 2]
+        m_th = sq_wth * (S_const[..., 2] - th_ref)
+        u_scale = torch.tensor([1.0, math.sqrt(f.omega_weight_scale)], dtype=s0.dtype,
+                               device=s0.device).repeat(T)
+        diag_u = sq_wu[:, None] * u_scale
+        M_u = torch.diag_embed(diag_u)
+        m_u = -diag_u * x.reference_controls.reshape(Bsz, -1)
+        M = torch.cat((M_pos, M_th, M_u), dim=1)
+        m = torch.cat((m_pos, m_th, m_u), dim=1)
+        if self.cost_factor == "qr":
+            # ‖Mu + m‖² = ‖Ru + Qᵀm‖² + const: same minimiser, 2T instead of 5T residual rows.
+            Q, R = torch.linalg.qr(M, mode="reduced")
+            m = (Q.transpose(-1, -2) @ m.unsqueeze(-1)).squeeze(-1)
+            M = R
+        out = [M, m, x.velocity]
+        if self.n_safety:
+            J = f.n_cbf
+            H_lin, H_const = safety_affine(
+                pos_lin, S_const[..., :2], x.nominal_states[:, 1:, :2], x.direction[:, :J],
+                x.distance[:, :J], d_safe,
+            )
+            valid = (x.neighbor[:, :J] >= 0).to(s0.dtype)
+            if f.penalty == "hocbf":
+                G = hocbf_residual(H_lin.transpose(-1, -2), f.gamma, f.hocbf_horizon)
+                G = G.transpose(-1, -2)
+                h = hocbf_residual(H_const, f.gamma, f.hocbf_horizon)
+            else:
+                G, h = H_lin, H_const
+            # A padding neighbour gets G = 0, h = 0: its slack is 0 and it adds nothing.
+            G = G * valid[:, :, None, None]
+            h = h * valid[:, :, None]
+            out += [G.reshape(Bsz, -1, n_u), h.reshape(Bsz, -1)]
+        return tuple(out)
+
+    # ------------------------------------------------------------------ solve
+    def _call_layer(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """One batched layer call. Returns (u (b, 2T), ok (b,) bool)."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = self._layer(*params, solver_args=self.solver_args)
+        u = sol[0]
+        ok = torch.isfinite(u).all(-1)
+        if self.solver == "moreau":
+            info = self._layer.ctx.solver_ctx.get_torch_solver("cpu").info
+            status = getattr(info, "status", None)
+            if status is not None:
+                if not isinstance(status, (list, tuple)):
+                    status = [status]
+                solved = torch.tensor([int(s) in (1, 4) for s in status], device=u.device)
+                ok = ok & solved
+        return u, ok
+
+    def _solve(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Batched solve that never raises: on an exception, retry robot by robot."""
+        try:
+            return self._call_layer(params)
+        except Exception:  # noqa: BLE001 - any solver error must end in the fallback, not a crash
+            pass
+        us, oks = [], []
+        n_u = 2 * self.formulation.horizon
+        for i in range(params[0].shape[0]):
+            try:
+                u, ok = self._call_layer([p[i:i + 1] for p in params])
+            except Exception:  # noqa: BLE001
+                u = params[0].new_zeros(1, n_u)
+                ok = torch.zeros(1, dtype=torch.bool)
+            us.append(u)
+            oks.append(ok)
+        return torch.cat(us), torch.cat(oks)
+
+    def _feasible(self, x: _Inputs, u: torch.Tensor) -> torch.Tensor:
+        """(b,) whether u satisfies the input and increment bounds within ``_BOUND_TOL``."""
+        lim, T = self.limits, self.formulation.horizon
+        U = u.detach().reshape(-1, T, 2)
+        tol = _BOUND_TOL
+        ok = ((U[..., 0] >= lim.v_min_mps - tol) & (U[..., 0] <= lim.v_max_mps + tol)
+              & (U[..., 1].abs() <= lim.w_max_radps + tol)).all(-1)
+        if self.formulation.increment_limits:
+            dU = torch.diff(torch.cat((x.velocity.detach().unsqueeze(1), U), 1), dim=1)
+            ok &= ((dU[..., 0].abs() <= lim.dv_max_mps + tol)
+                   & (dU[..., 1].abs() <= lim.dw_max_radps + tol)).all(-1)
+        return ok
+
+    def _admissible(self, x: _Inputs) -> torch.Tensor:
+        """(B,) robots whose inputs can be handed to the solver (finite, convex, feasible)."""
+        lim, f = self.limits, self.formulation
+        finite = torch.ones(x.state.shape[0], dtype=torch.bool, device=x.state.device)
+        for name in ("state", "velocity", "nominal_states", "nominal_controls", "reference_states",
+                     "reference_controls", "params"):
+            t = getattr(x, name)
+            finite &= torch.isfinite(t).reshape(t.shape[0], -1).all(-1)
+        J = f.n_cbf
+        valid = x.neighbor[:, :J] >= 0
+        gsf_ok = (torch.isfinite(x.direction[:, :J]).all(-1).all(-1)
+                  & torch.isfinite(x.distance[:, :J]).all(-1)) | ~valid
+        finite &= gsf_ok.all(-1)
+        convex = (x.params[:, 0] >= 0) & (x.params[:, 1] >= 0)
+        ok = finite & convex
+        if f.increment_limits:
+            # u_0 exists iff u_{-1} is within one increment of the input box.
+            v, w = x.velocity[:, 0], x.velocity[:, 1]
+            ok &= ((v >= lim.v_min_mps - lim.dv_max_mps) & (v <= lim.v_max_mps + lim.dv_max_mps)
+                   & (w.abs() <= lim.w_max_radps + lim.dw_max_radps))
+        return ok
+
+    # ------------------------------------------------------------------ forward
+    def _read(self, td: TensorDictBase) -> tuple[_Inputs, torch.Size]:
+        f = self.formulation
+        T = f.horizon
+        state = td.get(keys.STATE)
+        if state.shape[-1:] != (3,):
+            raise ValueError(f"SRLMPCModule: {keys.STATE} has shape {tuple(state.shape)}; "
+                             "expected (*batch, 3)")
+        lead = state.shape[:-1]
+        tensors = {}
+        specs = {
+            "velocity": (keys.VELOCITY, (2,)),
+            "nominal_states": (keys.NOMINAL_STATES, (T + 1, 3)),
+            "nominal_controls": (keys.NOMINAL_CONTROLS, (T, 2)),
+            "reference_states": (keys.REFERENCE_STATES, (T, 3)),
+            "reference_controls": (keys.REFERENCE_CONTROLS, (T, 2)),
+            "neighbor": (keys.GSF_NEIGHBOR, None),
+            "direction": (keys.GSF_DIRECTION, None),
+            "distance": (keys.GSF_DISTANCE, None),
+            "params": (keys.MPC_PARAMS, (3,)),
+        }
+        neighbor = td.get(keys.GSF_NEIGHBOR)
+        K = neighbor.shape[-1] if neighbor.dim() > len(lead) else 0
+        if K < f.n_cbf:
+            raise ValueError(f"SRLMPCModule: {keys.GSF_NEIGHBOR} has shape {tuple(neighbor.shape)};"
+                             f" expected (*batch, K) with K >= n_cbf={f.n_cbf}")
+        specs["neighbor"] = (keys.GSF_NEIGHBOR, (K,))
+        specs["direction"] = (keys.GSF_DIRECTION, (K, T, 2))
+        specs["distance"] = (keys.GSF_DISTANCE, (K, T))
+        for name, (key, tail) in specs.items():
+            t = td.get(key)
+            if tuple(t.shape) != tuple(lead) + tail:
+                raise ValueError(f"SRLMPCModule: {key} has shape {tuple(t.shape)}; expected "
+                                 f"{tuple(lead) + tail} (*batch={tuple(lead)}, T={T}, K={K})")
+            tensors[name] = t
+        B = int(math.prod(lead))
+        dev = state.device
+        flat = {"state": state.reshape(B, 3).to(torch.float64)}
+        for name, t in tensors.items():
+            t = t.reshape(B, *t.shape[len(lead):]).to(dev)
+            flat[name] = t if name == "neighbor" else t.to(torch.float64)
+        return _Inputs(**flat), lead
+
+    def _inactive(self, td: TensorDictBase, lead: torch.Size) -> torch.Tensor:
+        B = int(math.prod(lead))
+        out = torch.zeros(B, dtype=torch.bool, device=td.get(keys.STATE).device)
+        for key in (keys.ARRIVED, keys.COLLIDED):
+            flag = td.get(key, None)
+            if flag is not None:
+                out |= flag.reshape(B, -1).any(-1).to(out.device)
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Solve the HOCBF-MPC for every robot in ``tensordict`` and write the out_keys."""
+        x, lead = self._read(tensordict)
+        out_dtype = tensordict.get(keys.STATE).dtype
+        out_dtype = out_dtype if out_dtype.is_floating_point else torch.float32
+        U, status = self._plan(x, self._inactive(tensordict, lead))
+        T = self.formulation.horizon
+        s0 = torch.nan_to_num(x.state, nan=0.0, posinf=0.0, neginf=0.0)
+        states = unicycle_rollout(s0, U, self.limits.dt_s)
+        action = _clip_controls(U[:, 0], self.limits)
+        tensordict.set(keys.ACTION, action.reshape(*lead, 2).to(out_dtype))
+        tensordict.set(keys.PLAN_STATES, states.reshape(*lead, T + 1, 3).to(out_dtype))
+        tensordict.set(keys.PLAN_CONTROLS, U.reshape(*lead, T, 2).to(out_dtype))
+        tensordict.set(keys.MPC_STATUS, status.reshape(*lead, 1))
+        return tensordict
+
+    def _plan(self, x: _Inputs, inactive: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Planned controls (B, T, 2) float64 and status (B,) int64 for flattened inputs."""
+        T = self.formulation.horizon
+        admissible = self._admissible(x)
+        solve = admissible & ~inactive
+        fallback = brake_controls(x.velocity, self.limits, T)
+        status = (~admissible & ~inactive).to(torch.int64)
+        U = torch.where(inactive[:, None, None], torch.zeros_like(fallback), fallback)
+        idx = solve.nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            return U, status
+        xs = x.select(idx)
+        params = [p.cpu() for p in self.qp_parameters(xs)]
+        u, ok = self._solve(params)
+        u = u.to(x.state.device)
+        ok = ok.to(u.device) & self._feasible(xs, u)
+        # Rejected solutions are replaced before scattering, so no NaN enters the graph.
+        u = torch.where(ok[:, None], u, torch.zeros_like(u))
+        U_sol = torch.where(ok[:, None, None], u.reshape(-1, T, 2), fallback[idx])
+        U = U.index_copy(0, idx, U_sol)
+        status = status.index_copy(0, idx, (~ok).to(torch.int64))
+        return U, status

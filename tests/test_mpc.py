@@ -1,0 +1,350 @@
+"""Tests of the HOCBF-MPC module (SPEC §4): accuracy against an independent uncondensed solve,
+gradients, HOCBF residuals, the fallback and shapes/dtypes."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+from srl_mpc_tensordict import keys
+from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.modules.mpc import (
+    SOLVERS,
+    SRLMPCModule,
+    brake_controls,
+    hocbf_residual,
+    safety_affine,
+)
+
+torch.set_num_threads(2)
+
+LIMITS = RobotLimits()
+
+
+# ---------------------------------------------------------------------------- instances
+def random_instances(n: int, seed: int, formulation: Formulation | None = None,
+                     dtype=torch.float64) -> TensorDict:
+    """Plausible random robots: nominal = current state held at the last control, goal-aimed
+    reference, neighbours (robots 0.1-2 m away, some moving, some padding) as circles of 0.2 m."""
+    f = formulation or Formulation()
+    T, K, dt = f.horizon, f.n_neighbors, LIMITS.dt_s
+    g = torch.Generator().manual_seed(seed)
+
+    def U(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    state = torch.stack((U(n, lo=-5, hi=5), U(n, lo=-5, hi=5), U(n, lo=-math.pi, hi=math.pi)), -1)
+    vel = torch.stack((U(n, lo=-0.3, hi=1.5), U(n, lo=-1.5, hi=1.5)), -1)
+    nom_u = vel[:, None].expand(n, T, 2).clone()
+    nom_s = [state]
+    for k in range(T):
+        s = nom_s[-1]
+        nom_s.append(torch.stack((s[:, 0] + dt * nom_u[:, k, 0] * torch.cos(s[:, 2]),
+                                  s[:, 1] + dt * nom_u[:, k, 0] * torch.sin(s[:, 2]),
+                                  s[:, 2] + dt * nom_u[:, k, 1]), -1))
+    nom_s = torch.stack(nom_s, 1)
+    bearing = state[:, 2] + U(n, lo=-1.2, hi=1.2)
+    step = LIMITS.v_ref_mps * dt * torch.arange(1, T + 1, dtype=torch.float64)
+    ref_p = state[:, None, :2] + step[None, :, None] * torch.stack(
+        (torch.cos(bearing), torch.sin(bearing)), -1)[:, None]
+    ref_s = torch.cat((ref_p, bearing[:, None, None].expand(n, T, 1)), -1)
+    ref_u = torch.tensor([LIMITS.v_ref_mps, 0.0], dtype=torch.float64).expand(n, T, 2).clone()
+    # Neighbours: circles of radius 0.2 around the ego, ego also a 0.2 circle.
+    rng = U(n, K, lo=0.1, hi=2.0) + 0.4
+    ang = U(n, K, lo=-math.pi, hi=math.pi)
+    q0 = state[:, None, :2] + rng[..., None] * torch.stack((torch.cos(ang), torch.sin(ang)), -1)
+    qv = U(n, K, 2, lo=-1.0, hi=1.0) * (U(n, K) < 0.5)[..., None]
+    q = q0[:, :, None] + dt * torch.arange(1, T + 1, dtype=torch.float64)[None, None, :, None] \
+        * qv[:, :, None]
+    diff = nom_s[:, None, 1:, :2] - q
+    dist_c = diff.norm(dim=-1)
+    direction = diff / dist_c[..., None]
+    distance = (dist_c - 0.4).clamp_min(0.0)
+    order = distance.min(-1).values.argsort(-1)
+    direction = direction.gather(1, order[..., None, None].expand(-1, -1, T, 2))
+    distance = distance.gather(1, order[..., None].expand(-1, -1, T))
+    n_valid = torch.randint(1, K + 1, (n,), generator=g)
+    neighbor = torch.arange(K).expand(n, K).clone()
+    pad = torch.arange(K)[None] >= n_valid[:, None]
+    neighbor[pad] = -1
+    direction = torch.where(pad[..., None, None], torch.tensor([1.0, 0.0], dtype=torch.float64),
+                            direction)
+    distance = torch.where(pad[..., None], torch.full_like(distance, 10.0), distance)
+    params = torch.stack((U(n, lo=0.01, hi=1.0), U(n, lo=0.1, hi=10.0), U(n, lo=0.2, hi=1.0)), -1)
+    td = TensorDict(
+        {
+            keys.STATE: state, keys.VELOCITY: vel, keys.NOMINAL_STATES: nom_s,
+            keys.NOMINAL_CONTROLS: nom_u, keys.REFERENCE_STATES: ref_s,
+            keys.REFERENCE_CONTROLS: ref_u, keys.GSF_NEIGHBOR: neighbor,
+            keys.GSF_DIRECTION: direction, keys.GSF_DISTANCE: distance, keys.MPC_PARAMS: params,
+        },
+        batch_size=[],
+    )
+    return td.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+
+
+# ---------------------------------------------------------------------------- reference solve
+def reference_solve(td: TensorDict, i: int, f: Formulation, lim: RobotLimits = LIMITS) -> np.ndarray:
+    """Uncondensed QP with states as variables, explicit linearised dynamics and explicit neg()
+    penalty, solved directly by cvxpy + Clarabel at tight tolerance. Returns U (T, 2)."""
+    g = {k: td.get(k)[i].detach().double().numpy() for k in
+         (keys.STATE, keys.VELOCITY, keys.NOMINAL_STATES, keys.NOMINAL_CONTROLS,
+          keys.REFERENCE_STATES, keys.REFERENCE_CONTROLS, keys.GSF_DIRECTION, keys.GSF_DISTANCE,
+          keys.MPC_PARAMS)}
+    nbr = td.get(keys.GSF_NEIGHBOR)[i].numpy()
+    T, dt = f.horizon, lim.dt_s
+    s0, u_prev = g[keys.STATE], g[keys.VELOCITY]
+    sb, ub = g[keys.NOMINAL_STATES].copy(), g[keys.NOMINAL_CONTROLS]
+    w_p, w_u, d_safe = g[keys.MPC_PARAMS]
+    S = cp.Variable((T + 1, 3))
+    Uv = cp.Variable((T, 2))
+    cons = [S[0] == s0]
+    for k in range(T):
+        th, v = sb[k, 2], ub[k, 0]
+        vj = v
+        if f.lin_speed_floor_mps > 0 and abs(v) < f.lin_speed_floor_mps:
+            vj = math.copysign(f.lin_speed_floor_mps, v if v != 0 else 1.0)
+        # First-order Taylor expansion of the unicycle around (s̄_k, ū_k).
+        fx = np.array([sb[k, 0] + dt * v * np.cos(th), sb[k, 1] + dt * v * np.sin(th),
+                       th + dt * ub[k, 1]])
+        cons += [
+            S[k + 1, 0] == fx[0] - dt * vj * np.sin(th) * (S[k, 2] - th)
+            + (S[k, 0] - sb[k, 0]) + dt * np.cos(th) * (Uv[k, 0] - v),
+            S[k + 1, 1] == fx[1] + dt * vj * np.cos(th) * (S[k, 2] - th)
+            + (S[k, 1] - sb[k, 1]) + dt * np.sin(th) * (Uv[k, 0] - v),
+            S[k + 1, 2] == fx[2] + (S[k, 2] - th) + dt * (Uv[k, 1] - ub[k, 1]),
+        ]
+    cons += [Uv[:, 0] >= lim.v_min_mps, Uv[:, 0] <= lim.v_max_mps,
+             cp.abs(Uv[:, 1]) <= lim.w_max_radps]
+    if f.increment_limits:
+        dU = cp.vstack([Uv[0:1] - u_prev[None], Uv[1:] - Uv[:-1]])
+        cons += [cp.abs(dU[:, 0]) <= lim.dv_max_mps, cp.abs(dU[:, 1]) <= lim.dw_max_radps]
+    th_ref = g[keys.REFERENCE_STATES][:, 2]
+    cost = (w_p * cp.sum_squares(S[1:, :2] - g[keys.REFERENCE_STATES][:, :2])
+            + f.w_theta * cp.sum_squares(S[1:, 2] - th_ref)
+            + w_u * cp.sum_squares(Uv[:, 0] - g[keys.REFERENCE_CONTROLS][:, 0])
+            + w_u * f.omega_weight_scale * cp.sum_squares(Uv[:, 1] - g[keys.REFERENCE_CONTROLS][:, 1]))
+    pen = 0
+    for j in range(f.n_cbf):
+        if nbr[j] < 0 or f.penalty == "none":
+            continue
+        mu, d = g[keys.GSF_DIRECTION][j], g[keys.GSF_DISTANCE][j]
+        H = [d[k - 1] + mu[k - 1] @ (S[k, :2] - sb[k, :2]) - d_safe for k in range(1, T + 1)]
+        a = 1 - f.gamma
+        if f.penalty == "hocbf":
+            terms = [H[k + 1] - 2 * a * H[k] + a * a * H[k - 1] for k in range(1, f.hocbf_horizon + 1)]
+        else:
+            terms = H
+        pen = pen + sum(cp.square(cp.neg(t)) for t in terms)
+    prob = cp.Problem(cp.Minimize(cost + f.rho_obs / 2 * pen), cons)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+    assert prob.status == cp.OPTIMAL, prob.status
+    return Uv.value
+
+
+_N_ACC = 100
+_FORMS = {"default": Formulation(), "literal_distance": Formulation.literal(penalty="distance"),
+          "floor": Formulation(lin_speed_floor_mps=0.3)}
+
+
+@pytest.fixture(scope="module")
+def accuracy_cases():
+    cases = {}
+    for name, f in _FORMS.items():
+        td = random_instances(_N_ACC, seed=1, formulation=f)
+        cases[name] = (td, np.stack([reference_solve(td, i, f) for i in range(_N_ACC)]))
+    return cases
+
+
+_MODULES: dict = {}
+
+
+def _module(solver: str, f: Formulation, **kw) -> SRLMPCModule:
+    key = (solver, f, tuple(sorted(kw.items())))
+    if key not in _MODULES:
+        _MODULES[key] = SRLMPCModule(f, LIMITS, solver=solver, **kw)
+    return _MODULES[key]
+
+
+# ---------------------------------------------------------------------------- (a) accuracy
+@pytest.mark.parametrize("form", list(_FORMS))
+@pytest.mark.parametrize("solver", list(SOLVERS))
+def test_matches_uncondensed_reference(accuracy_cases, solver, form):
+    td, ref = accuracy_cases[form]
+    mod = _module(solver, _FORMS[form])
+    with torch.no_grad():
+        out = mod(td.clone())
+    assert (out.get(keys.MPC_STATUS) == 0).all()
+    U = out.get(keys.PLAN_CONTROLS).numpy()
+    assert np.abs(U - ref).max() <= 1e-4
+
+
+def test_full_cost_factor_matches_qr(accuracy_cases):
+    td, ref = accuracy_cases["default"]
+    with torch.no_grad():
+        out = _module("clarabel", _FORMS["default"], cost_factor="full")(td.clone())
+    assert np.abs(out.get(keys.PLAN_CONTROLS).numpy() - ref).max() <= 1e-4
+
+
+# ---------------------------------------------------------------------------- (c) HOCBF
+def test_hocbf_residual_matches_paper_equation():
+    g = torch.Generator().manual_seed(0)
+    H = torch.randn(4, 3, 5, generator=g, dtype=torch.float64)
+    for gamma in (0.1, 0.9, 1.0):
+        for H_c in (1, 2, 3):
+            eta = hocbf_residual(H, gamma, H_c)
+            for k in range(1, H_c + 1):  # paper indices k = 1..H_c; H index k−1 holds step k
+                expect = H[..., k + 1] - 2 * (1 - gamma) * H[..., k] + (1 - gamma) ** 2 * H[..., k - 1]
+                torch.testing.assert_close(eta[..., k - 1], expect)
+    with pytest.raises(ValueError, match="H_c=4"):
+        hocbf_residual(H, 0.9, 4)
+
+
+def test_safety_affine_matches_direct_evaluation():
+    g = torch.Generator().manual_seed(0)
+    B, J, T, n_u = 3, 2, 5, 10
+    pos_lin = torch.randn(B, T, 2, n_u, generator=g, dtype=torch.float64)
+    pos_const = torch.randn(B, T, 2, generator=g, dtype=torch.float64)
+    nom = torch.randn(B, T, 2, generator=g, dtype=torch.float64)
+    mu = torch.nn.functional.normalize(torch.randn(B, J, T, 2, generator=g, dtype=torch.float64),
+                                       dim=-1)
+    d = torch.rand(B, J, T, generator=g, dtype=torch.float64)
+    ds = torch.rand(B, generator=g, dtype=torch.float64)
+    u = torch.randn(B, n_u, generator=g, dtype=torch.float64)
+    H_lin, H_const = safety_affine(pos_lin, pos_const, nom, mu, d, ds)
+    p = (pos_lin @ u[:, None, :, None]).squeeze(-1) + pos_const
+    direct = d + (mu * (p - nom)[:, None]).sum(-1) - ds[:, None, None]
+    torch.testing.assert_close((H_lin @ u[:, None, :, None]).squeeze(-1), direct - H_const)
+
+
+# ---------------------------------------------------------------------------- (d) fallback
+@pytest.mark.parametrize("solver", list(SOLVERS))
+def test_fallback_on_broken_robot(solver):
+    f = Formulation()
+    td = random_instances(6, seed=3, formulation=f)
+    mod = _module(solver, f)
+    with torch.no_grad():
+        good = mod(td.clone())
+    broken = td.clone()
+    broken.get(keys.GSF_DISTANCE)[1, 0, 2] = float("nan")  # NaN in an active neighbour's GSF
+    broken.get(keys.VELOCITY)[4] = torch.tensor([3.0, 0.0], dtype=torch.float64)  # infeasible Δu
+    with torch.no_grad():
+        out = mod(broken)
+    status = out.get(keys.MPC_STATUS).squeeze(-1)
+    assert status.tolist() == [0, 1, 0, 0, 1, 0]
+    for k in (keys.ACTION, keys.PLAN_STATES, keys.PLAN_CONTROLS):
+        assert torch.isfinite(out.get(k)).all()
+    keep = torch.tensor([0, 2, 3, 5])
+    torch.testing.assert_close(out.get(keys.PLAN_CONTROLS)[keep],
+                               good.get(keys.PLAN_CONTROLS)[keep], atol=1e-6, rtol=0)
+    brake = brake_controls(broken.get(keys.VELOCITY)[[1, 4]], LIMITS, f.horizon)
+    torch.testing.assert_close(out.get(keys.PLAN_CONTROLS)[[1, 4]], brake)
+    # Robot 1 brakes by at most dv_max from its last control.
+    dv = (out.get(keys.ACTION)[1] - broken.get(keys.VELOCITY)[1]).abs()
+    assert dv[0] <= LIMITS.dv_max_mps + 1e-12 and dv[1] <= LIMITS.dw_max_radps + 1e-12
+
+
+def test_fallback_when_solver_raises(monkeypatch):
+    f = Formulation()
+    td = random_instances(4, seed=4, formulation=f)
+    mod = SRLMPCModule(f, LIMITS, solver="clarabel")
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(mod, "_call_layer", boom)
+    with torch.no_grad():
+        out = mod(td)
+    assert (out.get(keys.MPC_STATUS) == 1).all()
+    assert torch.isfinite(out.get(keys.ACTION)).all()
+
+
+def test_inactive_robots_are_skipped():
+    f = Formulation()
+    td = random_instances(4, seed=5, formulation=f)
+    td.set(keys.ARRIVED, torch.tensor([[True], [False], [False], [False]]))
+    td.set(keys.COLLIDED, torch.tensor([[False], [False], [True], [False]]))
+    with torch.no_grad():
+        out = _module("clarabel", f)(td)
+    assert out.get(keys.MPC_STATUS).squeeze(-1).tolist() == [0, 0, 0, 0]
+    assert (out.get(keys.ACTION)[[0, 2]] == 0).all()
+    assert (out.get(keys.ACTION)[[1, 3]] != 0).any()
+
+
+# ---------------------------------------------------------------------------- (e) shapes
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_leading_dims_dtype_and_sequential(dtype):
+    f = Formulation()
+    flat = random_instances(2 * 3 * 4, seed=6, formulation=f)
+    td = TensorDict(
+        {k: flat.get(k).reshape(2, 3, 4, *flat.get(k).shape[1:]) for k in flat.keys(True, True)},
+        batch_size=[2, 3],
+    )
+    td = td.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+    mod = _module("clarabel", f)
+    seq = TensorDictSequential(
+        TensorDictModule(lambda p: p, in_keys=[keys.MPC_PARAMS], out_keys=[keys.MPC_PARAMS]), mod
+    )
+    with torch.no_grad():
+        out = seq(td.clone())
+    T = f.horizon
+    expect = {keys.ACTION: (2,), keys.PLAN_STATES: (T + 1, 3), keys.PLAN_CONTROLS: (T, 2)}
+    for k, tail in expect.items():
+        assert out.get(k).shape == (2, 3, 4, *tail)
+        assert out.get(k).dtype == dtype
+    assert out.get(keys.MPC_STATUS).shape == (2, 3, 4, 1)
+    assert out.get(keys.MPC_STATUS).dtype == torch.int64
+    with torch.no_grad():
+        flat_out = mod(flat.apply(lambda t: t.to(dtype) if t.is_floating_point() else t))
+    torch.testing.assert_close(out.get(keys.ACTION).reshape(-1, 2), flat_out.get(keys.ACTION),
+                               atol=1e-4 if dtype == torch.float32 else 1e-7, rtol=0)
+    # Plan states are the nonlinear rollout of the plan controls, starting at the current state.
+    torch.testing.assert_close(out.get(keys.PLAN_STATES)[..., 0, :], td.get(keys.STATE))
+
+
+def test_bad_shape_names_the_key():
+    f = Formulation()
+    td = random_instances(3, seed=7, formulation=f)
+    td.set(keys.REFERENCE_STATES, torch.zeros(3, f.horizon + 1, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="reference"):
+        _module("clarabel", f)(td)
+
+
+# ---------------------------------------------------------------------------- (b) gradients
+def _stable_instance(f: Formulation, seed: int) -> TensorDict:
+    """One robot whose active set is stable: far from the increment bounds, a close neighbour."""
+    td = random_instances(1, seed=seed, formulation=f)
+    td.set(keys.VELOCITY, torch.tensor([[0.8, 0.0]], dtype=torch.float64))
+    td.set(keys.NOMINAL_CONTROLS, td.get(keys.VELOCITY)[:, None].expand(1, f.horizon, 2).clone())
+    return td
+
+
+@pytest.mark.parametrize("solver", ["clarabel", "moreau"])
+def test_gradcheck_params_and_gsf(solver):
+    f = Formulation()
+    td = _stable_instance(f, seed=11)
+    args = {"mode": "dense"} if SOLVERS[solver]["solver"] is None else {}
+    mod = SRLMPCModule(f, LIMITS, solver=solver, solver_args=args)
+    base = td.clone()
+
+    def fn(params, direction, distance):
+        t = base.clone()
+        t.set(keys.MPC_PARAMS, params)
+        t.set(keys.GSF_DIRECTION, direction)
+        t.set(keys.GSF_DISTANCE, distance)
+        out = mod(t)
+        return out.get(keys.ACTION), out.get(keys.PLAN_STATES)
+
+    inputs = tuple(td.get(k).clone().requires_grad_(True)
+                   for k in (keys.MPC_PARAMS, keys.GSF_DIRECTION, keys.GSF_DISTANCE))
+    out = fn(*inputs)
+    assert (base.get(keys.MPC_STATUS) if keys.MPC_STATUS in base.keys(True) else None) is None
+    grads = torch.autograd.grad(out[0].sum(), inputs)
+    assert any(g.abs().sum() > 0 for g in grads)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-4, rtol=1e-3)
