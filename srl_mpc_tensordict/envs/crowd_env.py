@@ -178,11 +178,23 @@ class PolygonCrowdEnv(EnvBase):
         )
         self.reward_spec = C(agents=C(reward=u(1), shape=bn), shape=(b,))
         wflag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool)  # noqa: E731
-        self.done_spec = C(
-            done=wflag(), terminated=wflag(), truncated=wflag(),
-            agents=C(done=flag(), terminated=flag(), truncated=flag(), shape=bn),
-            shape=(b,),
-        )
+        robot_done = C(done=flag(), terminated=flag(), truncated=flag(), shape=bn)
+        if self.mode == "training":
+            # Robot-level done only: TorchRL lets root done keys override nested ones when it
+            # decides on resets, and training resets robots one by one (a finished world flags
+            # all of its robots, and _reset then redraws the whole world).
+            self.done_spec = C(agents=robot_done, shape=(b,))
+        else:
+            self.done_spec = C(done=wflag(), terminated=wflag(), truncated=wflag(),
+                               agents=robot_done, shape=(b,))
+
+    def set_episodes(self, episodes) -> None:
+        """Draw the worlds of the next full reset as these episode indices ``(B,)`` (each world's
+        layout is fully determined by (scenario, N, seed, episode))."""
+        episodes = torch.as_tensor(episodes, dtype=torch.long).reshape(-1)
+        if episodes.numel() != self.batch_size[0]:
+            raise ValueError(f"episodes: expected {self.batch_size[0]} indices, got {episodes.numel()}")
+        self._episode_queue = episodes
 
     def _set_seed(self, seed: int | None):
         self.seed = int(seed or 0)
@@ -253,7 +265,7 @@ class PolygonCrowdEnv(EnvBase):
         b = self.batch_size[0]
         world_mask = torch.ones(b, dtype=torch.bool)
         robot_mask = torch.zeros(b, self.n_robots, dtype=torch.bool)
-        episodes = None
+        episodes, self._episode_queue = getattr(self, "_episode_queue", None), None
         if tensordict is not None:
             if "_reset" in tensordict.keys():
                 world_mask = tensordict.get("_reset").reshape(b).clone()
@@ -261,7 +273,9 @@ class PolygonCrowdEnv(EnvBase):
                 world_mask = torch.zeros(b, dtype=torch.bool)
             if K.RESET in tensordict.keys(True):
                 robot_mask = tensordict.get(K.RESET).reshape(b, self.n_robots)
-            if "episode" in tensordict.keys() and "_reset" not in tensordict.keys() and K.RESET not in tensordict.keys(True):
+                if self.mode == "training" and "_reset" not in tensordict.keys():
+                    world_mask = robot_mask.all(1) & self._training_world_end()
+            if "episode" in tensordict.keys() and "_reset" not in tensordict.keys():
                 episodes = tensordict.get("episode")
         for bi in world_mask.nonzero()[:, 0].tolist():
             if episodes is not None:
@@ -283,8 +297,6 @@ class PolygonCrowdEnv(EnvBase):
         if self.mode == "training":
             for key in (K.DONE, K.TERMINATED, K.TRUNCATED):
                 out.set(key, zeros.clone())
-            for key in ("done", "terminated", "truncated"):
-                out.set(key, torch.zeros(b, 1, dtype=torch.bool))
         else:
             fin = (self._arrived | self._collided)[..., None]
             out.set(K.DONE, fin.clone())
@@ -295,6 +307,9 @@ class PolygonCrowdEnv(EnvBase):
             out.set("terminated", wdone.clone())
             out.set("truncated", torch.zeros(b, 1, dtype=torch.bool))
         return out
+
+    def _training_world_end(self) -> torch.Tensor:
+        return self._arrived.all(1) | (self._world_steps >= self.world.world_max_steps)
 
     def _world_done(self) -> torch.Tensor:
         finished = (self._arrived | self._collided).all(1)
@@ -362,15 +377,10 @@ class PolygonCrowdEnv(EnvBase):
             timeout = active & ~stopped & (self._robot_steps >= self.world.max_steps)
             st["timeouts"] += timeout.sum(1)
             term = (new_arr | new_col)[..., None]
-            trunc = timeout[..., None]
+            trunc = (timeout | self._training_world_end()[:, None])[..., None] & ~term
             out.set(K.TERMINATED, term)
             out.set(K.TRUNCATED, trunc)
             out.set(K.DONE, term | trunc)
-            all_arr = self._arrived.all(1, keepdim=True)
-            wtrunc = (self._world_steps >= self.world.world_max_steps)[:, None] & ~all_arr
-            out.set("terminated", all_arr)
-            out.set("truncated", wtrunc)
-            out.set("done", all_arr | wtrunc)
         else:
             fin = stopped[..., None]
             out.set(K.TERMINATED, fin.clone())
