@@ -125,6 +125,7 @@ class PolygonCrowdEnv(EnvBase):
             "arrive_step": torch.full((b, n), -1, dtype=torch.long),
             "path_m": torch.zeros(b, n, dtype=f64),
             "speed_sum": torch.zeros(b, n, dtype=f64),
+            "speed_sq_sum": torch.zeros(b, n, dtype=f64),
             "active_frames": torch.zeros(b, n, dtype=torch.long),
             "collision": torch.zeros(b, dtype=torch.bool),
             "spawned": torch.zeros(b, dtype=torch.long),
@@ -347,6 +348,7 @@ class PolygonCrowdEnv(EnvBase):
         st = self.stats
         st["path_m"] += v.abs() * dt * active
         st["speed_sum"] += v.abs() * active
+        st["speed_sq_sum"] += v.square() * active
         st["active_frames"] += active.long()
 
         world_v = to_world(self._foot, self._state)

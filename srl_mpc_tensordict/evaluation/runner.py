@@ -1,0 +1,190 @@
+"""The evaluation runner: episodes batched across worlds, per-episode records, SPEC §2 summary."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torchrl.envs.utils import step_mdp
+
+from .. import keys as K
+
+COLUMNS = ("controller", "scenario", "robots", "episodes", "seed", "success", "collision", "timeout",
+           "time_mean", "time_std", "speed_mean", "speed_std", "path_mean", "path_std")
+
+
+@dataclass
+class EvalResult:
+    """``summary``: the SPEC §8 columns plus ``ctrl_ms_mean/std`` (per-robot per-step controller
+    time, ms) and ``steps``; ``episodes``: one record per episode; ``frames``: recorded frames of
+    the episodes asked for (episode index -> list of frame dicts)."""
+
+    summary: dict
+    episodes: list[dict]
+    frames: dict[int, list[dict]] = field(default_factory=dict)
+
+
+def _std(x):
+    return float(np.std(x)) if len(x) else float("nan")
+
+
+def _mean(x):
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
+def summarize(records: list[dict], controller: str, scenario: str, robots: int, seed: int,
+              ctrl_ms: list[float]) -> dict:
+    """Aggregate episode records into the SPEC §2 metrics (± are stds over the pooled samples)."""
+    n = len(records)
+    times = np.concatenate([r["times_s"] for r in records]) if n else np.zeros(0)
+    paths = np.concatenate([r["paths_m"] for r in records]) if n else np.zeros(0)
+    frames = sum(r["active_frames"] for r in records)
+    s1 = sum(r["speed_sum"] for r in records)
+    s2 = sum(r["speed_sq_sum"] for r in records)
+    speed_mean = s1 / frames if frames else float("nan")
+    speed_std = math.sqrt(max(s2 / frames - speed_mean**2, 0.0)) if frames else float("nan")
+    rate = lambda key: 100.0 * sum(r["outcome"] == key for r in records) / max(n, 1)  # noqa: E731
+    return {
+        "controller": controller, "scenario": scenario, "robots": robots, "episodes": n,
+        "seed": seed, "success": rate("success"), "collision": rate("collision"),
+        "timeout": rate("timeout"), "time_mean": _mean(times), "time_std": _std(times),
+        "speed_mean": speed_mean, "speed_std": speed_std, "path_mean": _mean(paths),
+        "path_std": _std(paths), "ctrl_ms_mean": _mean(ctrl_ms), "ctrl_ms_std": _std(ctrl_ms),
+    }
+
+
+def run_episodes(controller, env, episodes: list[int], record: set[int] = frozenset(),
+                 progress=None, max_steps: int | None = None, callback=None):
+    """Run the given episode indices on ``env`` in chunks of ``num_envs`` worlds.
+
+    Returns:
+        (records, frames, ctrl_ms): per-episode dicts, recorded frames, per-step controller time
+        per robot [ms].
+    """
+    from ..render import frame_from_td
+
+    base = env.base_env if hasattr(env, "base_env") else env
+    b, n = base.batch_size[0], base.n_robots
+    dt = base.limits.dt_s
+    limit = max_steps or base.world.max_steps
+    records, frames, ctrl_ms = [], {}, []
+    for start in range(0, len(episodes), b):
+        chunk = list(episodes[start : start + b])
+        padded = chunk + [episodes[-1] + 1 + i for i in range(b - len(chunk))]
+        base.set_episodes(padded)
+        td = env.reset()
+        if hasattr(controller, "reset"):
+            controller.reset()
+        rec_worlds = [w for w, e in enumerate(chunk) if e in record]
+        for w in rec_worlds:
+            frames[chunk[w]] = [frame_from_td(td, w)]
+        done = torch.zeros(b, dtype=torch.bool)
+        for _ in range(limit):
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                td = controller(td)
+                ctrl_ms.append(1e3 * (time.perf_counter() - t0) / (b * n))
+                td = env.step(td)
+            nxt = td["next"]
+            for w in rec_worlds:
+                if not done[w]:
+                    fr = frame_from_td(nxt, w)
+                    if K.PLAN_STATES in td.keys(True):
+                        fr["plan"] = td.get(K.PLAN_STATES)[w].detach().cpu().double()
+                    frames[chunk[w]].append(fr)
+            done = done | nxt.get("done").reshape(b).cpu()
+            if callback is not None:
+                callback(td)
+            td = step_mdp(td)
+            if done[: len(chunk)].all():
+                break
+        st = base.stats
+        for w, ep in enumerate(chunk):
+            arrived = base._arrived[w].cpu()
+            collided = bool(st["collision"][w])
+            steps = st["arrive_step"][w]
+            outcome = "collision" if collided else "success" if bool(arrived.all()) else "timeout"
+            records.append({
+                "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
+                "collided": int(base._collided[w].sum()), "steps": int(base._world_steps[w]),
+                "times_s": (steps[arrived].double() * dt).numpy(),
+                "paths_m": st["path_m"][w][arrived].numpy(),
+                "speed_sum": float(st["speed_sum"][w].sum()),
+                "speed_sq_sum": float(st["speed_sq_sum"][w].sum()),
+                "active_frames": int(st["active_frames"][w].sum()),
+            })
+        if progress is not None:
+            progress.update(len(chunk))
+    return records, frames, ctrl_ms
+
+
+def evaluate(
+    controller="manual_mpc",
+    scenario: str = "random_polygon",
+    n_robots: int = 15,
+    episodes: int = 100,
+    seed: int = 100,
+    num_envs: int | None = None,
+    perturbation: str | None = None,
+    level: float | None = None,
+    record: list[int] | None = None,
+    progress: bool = True,
+    env_kwargs: dict | None = None,
+    **controller_overrides,
+) -> EvalResult:
+    """Evaluate a controller on ``episodes`` worlds of a scenario (SPEC §2 protocol).
+
+    Args:
+        controller: a name of ``make_controller`` or a tensordict module writing
+            ``("agents","action")`` (its ``formulation`` attribute, if any, configures the env).
+        scenario: scenario name, ``"custom"`` (pass ``env_kwargs={"robots": ..., "obstacles": ...}``)
+            or a YAML world path.
+        n_robots, episodes, seed: episode e is world ``(scenario, n_robots, seed, e)``.
+        num_envs: worlds simulated in parallel (default min(episodes, 16)); results do not depend
+            on it.
+        perturbation, level: robustness perturbation (``"noise"`` σ [m], ``"action_delay"`` or
+            ``"param_delay"`` K [steps]).
+        record: episode indices whose frames are kept (for GIFs).
+        progress: show a tqdm bar.
+        env_kwargs: extra ``make_env`` keywords.
+        **controller_overrides: passed to ``make_controller``.
+    """
+    from ..envs import make_env
+    from ..modules.registry import make_controller
+
+    name = controller if isinstance(controller, str) else getattr(controller, "name", "custom")
+    if isinstance(controller, str):
+        controller = make_controller(controller, **controller_overrides)
+    elif controller_overrides:
+        raise ValueError(f"evaluate: controller overrides {sorted(controller_overrides)} need a name")
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    num_envs = num_envs or min(episodes, 16)
+    kwargs = dict(env_kwargs or {})
+    if getattr(controller, "formulation", None) is not None:
+        kwargs.setdefault("formulation", controller.formulation)
+    transforms = []
+    if perturbation is not None:
+        from ..envs.perturbations import make_perturbation
+
+        controller, transforms = make_perturbation(perturbation, level, controller, seed=seed)
+    env = make_env(scenario, n_robots=n_robots, num_envs=num_envs, seed=seed,
+                   transforms=transforms, **kwargs)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes, desc=f"{name} {scenario} N={n_robots}", unit="ep", leave=False)
+    try:
+        records, frames, ctrl_ms = run_episodes(controller, env, list(range(episodes)),
+                                                set(record or []), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = summarize(records, name, str(scenario), env.base_env.n_robots, seed, ctrl_ms)
+    if perturbation is not None:
+        summary.update(perturbation=perturbation, level=level)
+    return EvalResult(summary, records, frames)

@@ -1,0 +1,96 @@
+"""``make_controller``: every controller of SPEC §6 by name, as a tensordict module.
+
+Each controller reads the env's keys and writes ``("agents","action")``. MPC controllers carry the
+``Formulation`` they were built with (``controller.formulation``) so that the evaluation runner
+builds the env (nominal, reference, GSFs) with the same choices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+
+from ..config import Formulation, RobotLimits
+
+MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
+BASELINES = ("orca", "avocado", "vo_polytope")
+CONTROLLERS = MPC_CONTROLLERS + BASELINES
+
+# SPEC §6 / paper Table evaluation_parameters.
+MANUAL_PARAMS = (0.01, 10.0, 0.2)
+RULE_BASE_PARAMS = (0.01, 10.0, 0.30)
+RULE_SWITCHED_PARAMS = (1.0, 0.1, 0.20)
+
+
+class Controller(TensorDictSequential):
+    """A named controller pipeline; ``reset()`` clears per-episode state of its modules."""
+
+    def __init__(self, name: str, *modules, formulation: Formulation | None = None):
+        super().__init__(*modules)
+        self.name = name
+        self.formulation = formulation
+
+    def reset(self):
+        for m in self.module:
+            if hasattr(m, "reset"):
+                m.reset()
+
+
+def _formulation(formulation, fields: dict) -> Formulation:
+    if isinstance(formulation, Formulation):
+        return formulation.replace(**fields) if fields else formulation
+    return Formulation.preset(formulation, **fields)
+
+
+def make_controller(name: str, formulation: str | Formulation | None = None, **overrides):
+    """Build a controller of SPEC §6.
+
+    Args:
+        name: one of ``CONTROLLERS``.
+        formulation: ``"default"`` (our measured defaults), ``"literal"`` (SPEC §4 as written) or a
+            :class:`Formulation` (MPC controllers only).
+        **overrides: any ``Formulation`` field (e.g. ``rho_obs=1000``); ``w_p``, ``w_u``,
+            ``d_safe`` for the fixed-parameter MPCs; ``solver``, ``solver_args``, ``limits``;
+            ``checkpoint`` for ``srl_mpc``; constructor keywords for the baselines.
+
+    Returns:
+        A :class:`Controller` (a ``TensorDictSequential``) writing ``("agents","action")``.
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller={name!r} is unknown; allowed: {list(CONTROLLERS)}")
+    limits = overrides.pop("limits", None) or RobotLimits()
+    if name in BASELINES:
+        if formulation not in (None, "default"):
+            raise ValueError(f"controller={name!r} has no MPC formulation; got {formulation!r}")
+        from . import baselines
+
+        cls = {"orca": baselines.OrcaController, "avocado": baselines.AvocadoController,
+               "vo_polytope": baselines.VOPolytopeController}[name]
+        return Controller(name, cls(limits, **overrides), formulation=Formulation())
+
+    from .mpc import SRLMPCModule
+    from .params import ConstantParams, StuckRuleParams
+
+    names = {f.name for f in dataclasses.fields(Formulation)}
+    f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
+    if name == "dist_mpc":
+        f_fields.setdefault("penalty", "distance")
+    form = _formulation(formulation, f_fields)
+    mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args") if k in overrides}
+    if name == "srl_mpc":
+        from ..policy import load_srl_mpc
+
+        return load_srl_mpc(overrides.pop("checkpoint", None), formulation=form, limits=limits,
+                            **mpc_kw, **overrides)
+    lam = {k: overrides.pop(k) for k in ("w_p", "w_u", "d_safe") if k in overrides}
+    if name == "rule_mpc":
+        base = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), RULE_BASE_PARAMS))
+        params: TensorDictModuleBase = StuckRuleParams(base=base, switched=RULE_SWITCHED_PARAMS,
+                                                       **overrides)
+    else:
+        if overrides:
+            raise ValueError(f"make_controller({name!r}): unknown options {sorted(overrides)}")
+        w = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), MANUAL_PARAMS))
+        params = ConstantParams(*w)
+    return Controller(name, params, SRLMPCModule(form, limits, **mpc_kw), formulation=form)
