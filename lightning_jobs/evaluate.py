@@ -1,0 +1,110 @@
+#!/usr/bin/env python
+"""Evaluate controllers over a density sweep and write results.csv / results.md / plots / GIFs.
+
+    python lightning_jobs/evaluate.py --controllers manual_mpc rule_mpc dist_mpc \
+        --scenario random_polygon --robots 15 20 25 --episodes 100 --seed 100 --out results/ablation
+
+Every cell is logged to MLflow (default ``sqlite:///mlflow.db`` in the working directory,
+``MLFLOW_TRACKING_URI`` or ``--tracking-uri`` override it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controllers", nargs="+", default=["manual_mpc"],
+                   help="controller names (make_controller)")
+    p.add_argument("--scenario", default="random_polygon", help="scenario name or YAML world file")
+    p.add_argument("--robots", nargs="+", type=int, default=[15], help="robot counts N")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--num-envs", type=int, default=16, help="worlds simulated in parallel")
+    p.add_argument("--formulation", default="default", choices=["default", "literal"],
+                   help="MPC formulation preset for the MPC controllers")
+    p.add_argument("--perturbation", choices=["noise", "action_delay", "param_delay"])
+    p.add_argument("--level", type=float, help="perturbation level (σ in m, or K in steps)")
+    p.add_argument("--gifs", type=int, default=1, help="GIFs per cell (first episodes); 0 = none")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--out", default="outputs/eval", help="output directory")
+    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--experiment", default="srl-mpc-evaluate")
+    p.add_argument("--no-mlflow", action="store_true", help="skip MLflow logging")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from srl_mpc_tensordict.evaluation import evaluate
+    from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
+    from srl_mpc_tensordict.evaluation.tables import results_markdown, write_csv
+    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
+    from srl_mpc_tensordict.render import save_gif
+    from srl_mpc_tensordict.tracking import start_run
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "python lightning_jobs/evaluate.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    rows = []
+    run = None
+    if not args.no_mlflow:
+        import mlflow
+
+        run = start_run(args.experiment, run_name=f"{'+'.join(args.controllers)} {args.scenario}",
+                        uri=args.tracking_uri)
+        run.__enter__()
+        mlflow.log_params({k: str(v) for k, v in vars(args).items()})
+    t_start = time.time()
+    try:
+        for name in args.controllers:
+            for n in args.robots:
+                kw = {}
+                if name in MPC_CONTROLLERS and args.formulation != "default":
+                    kw["formulation"] = args.formulation
+                t0 = time.time()
+                res = evaluate(name, scenario=args.scenario, n_robots=n, episodes=args.episodes,
+                               seed=args.seed, num_envs=min(args.num_envs, args.episodes),
+                               perturbation=args.perturbation, level=args.level,
+                               record=list(range(args.gifs)), **kw)
+                s = res.summary
+                rows.append(s)
+                print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
+                      f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
+                      f"ctrl {s['ctrl_ms_mean']:.3f} ms/robot  ({time.time() - t0:.0f} s)", flush=True)
+                gifs = [save_gif(fr, out / f"{name}_N{n}_ep{ep}.gif", every=3)
+                        for ep, fr in res.frames.items()]
+                if run is not None:
+                    import mlflow
+
+                    mlflow.log_metrics({f"{name}.N{n}.{k}": float(v) for k, v in s.items()
+                                        if isinstance(v, (int, float))})
+                    for g in gifs:
+                        mlflow.log_artifact(str(g), "gifs")
+                write_csv(rows, out / "results.csv")
+        (out / "results.md").write_text(results_markdown(rows, "Evaluation", command)
+                                         + f"\nWall time: {time.time() - t_start:.0f} s\n")
+        outcome_bars(rows, out / "outcomes.png")
+        success_vs_n(rows, out / "success_vs_n.png")
+        if run is not None:
+            import mlflow
+
+            for f in ("results.csv", "results.md", "outcomes.png", "success_vs_n.png"):
+                mlflow.log_artifact(str(out / f))
+    finally:
+        if run is not None:
+            run.__exit__(None, None, None)
+    print(f"wrote {out / 'results.csv'} and {out / 'results.md'}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""Plots of evaluation results (Agg): outcome bars (paper fig. baseline_comparison), success vs N."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def outcome_bars(rows: list[dict], path: str | Path) -> Path:
+    """Stacked success / collision / timeout bars per controller, one panel per N."""
+    plt = _plt()
+    ns = sorted({r["robots"] for r in rows})
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    fig, axes = plt.subplots(1, len(ns), figsize=(3.2 * len(ns), 3.2), sharey=True, squeeze=False)
+    for ax, n in zip(axes[0], ns):
+        sub = {r["controller"]: r for r in rows if r["robots"] == n}
+        x = range(len(ctrls))
+        s = [sub.get(c, {}).get("success", 0) for c in ctrls]
+        c_ = [sub.get(c, {}).get("collision", 0) for c in ctrls]
+        t = [sub.get(c, {}).get("timeout", 0) for c in ctrls]
+        ax.bar(x, s, color="#2ca02c", label="success")
+        ax.bar(x, c_, bottom=s, color="#d62728", label="collision")
+        ax.bar(x, t, bottom=[a + b for a, b in zip(s, c_)], color="#ff7f0e", label="timeout")
+        ax.set_xticks(list(x), ctrls, rotation=45, ha="right", fontsize=7)
+        ax.set_title(f"N = {n}", fontsize=9)
+    axes[0][0].set_ylabel("%")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def success_vs_n(rows: list[dict], path: str | Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        sub = sorted((r for r in rows if r["controller"] == c), key=lambda r: r["robots"])
+        ax.plot([r["robots"] for r in sub], [r["success"] for r in sub], "o-", label=c)
+    ax.set_xlabel("robots N")
+    ax.set_ylabel("success %")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def success_vs_level(rows: list[dict], path: str | Path) -> Path:
+    """Robustness: success vs level, one panel per perturbation."""
+    plt = _plt()
+    kinds = list(dict.fromkeys(r["perturbation"] for r in rows))
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3.4 * len(kinds), 3.0), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        sub = [r for r in rows if r["perturbation"] == kind]
+        ax.plot([float(r["level"]) for r in sub], [r["success"] for r in sub], "o-")
+        ax.set_title(kind, fontsize=9)
+        ax.set_ylim(-2, 102)
+        ax.set_xlabel("σ [m]" if kind == "noise" else "K [steps]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success %")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

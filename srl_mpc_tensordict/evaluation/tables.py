@@ -1,0 +1,104 @@
+"""results.csv / results.md writers and the paper's reference numbers (SPEC §6–7)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from .runner import COLUMNS
+
+PAPER = {  # (controller, N) -> (success, collision, timeout) %, paper Tables baseline/ablation
+    ("orca", 10): (86, 8, 6), ("orca", 15): (64, 20, 16), ("orca", 20): (29, 41, 30),
+    ("orca", 25): (7, 58, 35), ("avocado", 10): (95, 0, 5), ("avocado", 15): (72, 0, 28),
+    ("avocado", 20): (37, 0, 63), ("avocado", 25): (11, 0, 89), ("vo_polytope", 10): (65, 35, 0),
+    ("vo_polytope", 15): (52, 47, 1), ("vo_polytope", 20): (21, 78, 1),
+    ("vo_polytope", 25): (8, 91, 1), ("sarl", 10): (89, 8, 3), ("sarl", 15): (65, 32, 3),
+    ("sarl", 20): (38, 62, 0), ("sarl", 25): (21, 79, 0), ("rl_rvo", 10): (79, 14, 7),
+    ("rl_rvo", 15): (43, 41, 16), ("rl_rvo", 20): (12, 71, 17), ("rl_rvo", 25): (1, 90, 9),
+    ("dist_mpc", 15): (51, 46, 3), ("dist_mpc", 20): (15, 84, 1), ("dist_mpc", 25): (7, 92, 1),
+    ("manual_mpc", 15): (93, 2, 5), ("manual_mpc", 20): (75, 5, 20),
+    ("manual_mpc", 25): (68, 13, 19), ("rule_mpc", 15): (92, 1, 7), ("rule_mpc", 20): (85, 1, 14),
+    ("rule_mpc", 25): (75, 2, 23), ("srl_mpc", 10): (100, 0, 0), ("srl_mpc", 15): (98, 1, 1),
+    ("srl_mpc", 20): (93, 6, 1), ("srl_mpc", 25): (92, 6, 2),
+}
+PAPER_ROBUST = {  # (perturbation, level) -> success %, srl_mpc N = 15
+    ("noise", 0.0): 98, ("noise", 0.02): 100, ("noise", 0.05): 83, ("noise", 0.1): 40,
+    ("noise", 0.2): 1, ("action_delay", 0): 98, ("action_delay", 1): 99, ("action_delay", 2): 82,
+    ("action_delay", 3): 2, ("action_delay", 5): 0, ("param_delay", 0): 98, ("param_delay", 1): 98,
+    ("param_delay", 2): 100, ("param_delay", 3): 99, ("param_delay", 5): 100,
+}
+
+
+def write_csv(rows: list[dict], path: str | Path, extra: tuple[str, ...] = ()) -> Path:
+    """Write summary rows with the SPEC §8 columns (+ ``extra``, e.g. perturbation, level)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = list(COLUMNS) + list(extra)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.4g}" if isinstance(r.get(k), float) else r.get(k)) for k in cols})
+    return path
+
+
+def _sct(r) -> str:
+    return f"{r['success']:.0f} / {r['collision']:.0f} / {r['timeout']:.0f}"
+
+
+def results_markdown(rows: list[dict], title: str = "Results", command: str | None = None) -> str:
+    """Paper layout: one row per controller, one column per N (S / C / T %), paper beside ours,
+    followed by the navigation metrics table."""
+    ns = sorted({r["robots"] for r in rows})
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    by = {(r["controller"], r["robots"]): r for r in rows}
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Command:", "", f"    {command}", ""]
+    eps = sorted({r["episodes"] for r in rows})
+    lines += [f"Success / collision / timeout % ({', '.join(map(str, eps))} episodes per cell, "
+              f"seed {rows[0]['seed']}, scenario {rows[0]['scenario']}); paper in brackets.", ""]
+    lines.append("| controller | " + " | ".join(f"N = {n}" for n in ns) + " |")
+    lines.append("| --- |" + " --- |" * len(ns))
+    for c in ctrls:
+        cells = []
+        for n in ns:
+            r = by.get((c, n))
+            ref = PAPER.get((c, n))
+            ref_s = f" ({'/'.join(map(str, ref))})" if ref else ""
+            cells.append((_sct(r) if r else "—") + ref_s)
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += ["", "| controller | N | time [s] | speed [m/s] | path [m] | ctrl [ms/robot] |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for c in ctrls:
+        for n in ns:
+            r = by.get((c, n))
+            if r:
+                lines.append(
+                    f"| {c} | {n} | {r['time_mean']:.2f} ± {r['time_std']:.2f} | "
+                    f"{r['speed_mean']:.2f} ± {r['speed_std']:.2f} | {r['path_mean']:.2f} ± "
+                    f"{r['path_std']:.2f} | {r.get('ctrl_ms_mean', float('nan')):.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def robustness_markdown(rows: list[dict], command: str | None = None) -> str:
+    """Paper Table robustness_results layout: a row per perturbation, a column per level."""
+    lines = ["# Robustness (success %, paper in brackets)", ""]
+    if command:
+        lines += ["Command:", "", f"    {command}", ""]
+    for kind in ("noise", "action_delay", "param_delay"):
+        sub = [r for r in rows if r.get("perturbation") == kind]
+        if not sub:
+            continue
+        levels = [r["level"] for r in sub]
+        lines.append(f"| {kind} | " + " | ".join(str(lv) for lv in levels) + " |")
+        lines.append("| --- |" + " --- |" * len(levels))
+        cells = []
+        for r in sub:
+            key = (kind, float(r["level"]) if kind == "noise" else int(r["level"]))
+            ref = PAPER_ROBUST.get(key)
+            cells.append(f"{r['success']:.0f}" + (f" ({ref})" if ref is not None else "")
+                         + f" / C {r['collision']:.0f}")
+        lines.append(f"| {sub[0]['controller']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
