@@ -198,13 +198,21 @@ def compute_gsf(
         return GSF(neighbor, direction, distance)
     bi, ii, slot = sel[:, 0], sel[:, 1], sel[:, 2]
     jj = neighbor[bi, ii, slot]
-    ks = torch.arange(1, t1)
-    bn = bi.numpy()[:, None]
-    ego = geoms[bn, ii.numpy()[:, None], ks.numpy()[None, :]]  # (P, T)
-    nbr = geoms[bn, jj.numpy()[:, None], ks.numpy()[None, :]]
+    # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
+    # solve each unordered pair once.
+    o = n + m
+    lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
+    codes, inverse = torch.unique((bi * o + lo) * o + hi, return_inverse=True)
+    ub = (codes // (o * o)).numpy()
+    ua = ((codes // o) % o).numpy()
+    uc = (codes % o).numpy()
+    ks = np.arange(1, t1)
+    ego = geoms[ub[:, None], ua[:, None], ks[None, :]]  # (U, T)
+    nbr = geoms[ub[:, None], uc[:, None], ks[None, :]]
     lines = shapely.shortest_line(ego.ravel(), nbr.ravel())
-    pts = torch.as_tensor(shapely.get_coordinates(lines), dtype=dtype).view(len(sel), horizon, 2, 2)
-    diff = pts[:, :, 0] - pts[:, :, 1]  # ego point − neighbour point
+    pts = torch.as_tensor(shapely.get_coordinates(lines), dtype=dtype).view(len(codes), horizon, 2, 2)
+    sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
+    diff = (pts[:, :, 0] - pts[:, :, 1])[inverse] * sign  # ego point − neighbour point
     dist = diff.norm(dim=-1)
     mu = diff / dist.clamp_min(1e-12)[..., None]
 
