@@ -13,7 +13,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from srl_mpc_tensordict import keys
-from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.config import Formulation, ParamSpace, RobotLimits
+from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.modules.mpc import (
     SOLVERS,
     SRLMPCModule,
@@ -153,12 +154,39 @@ _FORMS = {"default": Formulation(), "literal_distance": Formulation.literal(pena
           "floor": Formulation(lin_speed_floor_mps=0.3)}
 
 
+def env_instances(n: int, seed: int) -> TensorDict:
+    """``n`` robot states from real ``random_polygon`` rollouts (4 envs × 15 robots, 12 steps driven
+    by the default MPC), robots still moving, λ drawn uniformly from the admissible box Λ."""
+    env = make_env("random_polygon", n_robots=15, num_envs=4, seed=0)
+    with torch.no_grad():
+        ro = env.rollout(12, SRLMPCModule(), break_when_any_done=False)
+    agents = ro.get("agents")
+    flat = agents.reshape(-1)
+    moving = ~(flat.get("arrived") | flat.get("collided")).squeeze(-1)
+    g = torch.Generator().manual_seed(seed)
+    idx = moving.nonzero().squeeze(-1)
+    idx = idx[torch.randperm(idx.numel(), generator=g)[:n]]
+    assert idx.numel() == n
+    td = TensorDict({k: flat.get(k[1:])[idx] for k in _MPC_IN_KEYS}, batch_size=[])
+    box = ParamSpace()
+    low, high = torch.tensor(box.low), torch.tensor(box.high)
+    td.set(keys.MPC_PARAMS, low + (high - low) * torch.rand(n, 3, generator=g))
+    return td.apply(lambda t: t.double() if t.is_floating_point() else t)
+
+
+_MPC_IN_KEYS = SRLMPCModule().in_keys
+
+
 @pytest.fixture(scope="module")
 def accuracy_cases():
     cases = {}
+    env_td = env_instances(_N_ACC, seed=0)
     for name, f in _FORMS.items():
-        td = random_instances(_N_ACC, seed=1, formulation=f)
-        cases[name] = (td, np.stack([reference_solve(td, i, f) for i in range(_N_ACC)]))
+        cases[name] = (env_td, np.stack([reference_solve(env_td, i, f) for i in range(_N_ACC)]))
+    # Random instances add what a short rollout rarely shows: reversing, fast turns, high speed.
+    f = _FORMS["default"]
+    td = random_instances(_N_ACC, seed=1, formulation=f)
+    cases["random"] = (td, np.stack([reference_solve(td, i, f) for i in range(_N_ACC)]))
     return cases
 
 
@@ -173,11 +201,11 @@ def _module(solver: str, f: Formulation, **kw) -> SRLMPCModule:
 
 
 # ---------------------------------------------------------------------------- (a) accuracy
-@pytest.mark.parametrize("form", list(_FORMS))
+@pytest.mark.parametrize("form", [*_FORMS, "random"])
 @pytest.mark.parametrize("solver", list(SOLVERS))
 def test_matches_uncondensed_reference(accuracy_cases, solver, form):
     td, ref = accuracy_cases[form]
-    mod = _module(solver, _FORMS[form])
+    mod = _module(solver, _FORMS.get(form, _FORMS["default"]))
     with torch.no_grad():
         out = mod(td.clone())
     assert (out.get(keys.MPC_STATUS) == 0).all()
@@ -186,7 +214,7 @@ def test_matches_uncondensed_reference(accuracy_cases, solver, form):
 
 
 def test_full_cost_factor_matches_qr(accuracy_cases):
-    td, ref = accuracy_cases["default"]
+    td, ref = accuracy_cases["random"]
     with torch.no_grad():
         out = _module("clarabel", _FORMS["default"], cost_factor="full")(td.clone())
     assert np.abs(out.get(keys.PLAN_CONTROLS).numpy() - ref).max() <= 1e-4
@@ -308,6 +336,15 @@ def test_leading_dims_dtype_and_sequential(dtype):
     torch.testing.assert_close(out.get(keys.PLAN_STATES)[..., 0, :], td.get(keys.STATE))
 
 
+def test_policy_in_env_rollout():
+    env = make_env("random_polygon", n_robots=5, num_envs=2, seed=3)
+    with torch.no_grad():
+        ro = env.rollout(3, _module("moreau", Formulation()), break_when_any_done=False)
+    assert ro.get(keys.ACTION).shape == (2, 3, 5, 2)
+    assert torch.isfinite(ro.get(keys.ACTION)).all()
+    assert (ro.get(keys.MPC_STATUS) == 0).all()
+
+
 def test_bad_shape_names_the_key():
     f = Formulation()
     td = random_instances(3, seed=7, formulation=f)
@@ -317,34 +354,70 @@ def test_bad_shape_names_the_key():
 
 
 # ---------------------------------------------------------------------------- (b) gradients
-def _stable_instance(f: Formulation, seed: int) -> TensorDict:
-    """One robot whose active set is stable: far from the increment bounds, a close neighbour."""
-    td = random_instances(1, seed=seed, formulation=f)
-    td.set(keys.VELOCITY, torch.tensor([[0.8, 0.0]], dtype=torch.float64))
-    td.set(keys.NOMINAL_CONTROLS, td.get(keys.VELOCITY)[:, None].expand(1, f.horizon, 2).clone())
+def _crafted_instance(f: Formulation) -> TensorDict:
+    """One robot at 0.8 m/s heading +x toward a static neighbour 0.25 m off its path, interior
+    optimum (no bound active) and an active HOCBF term: a locally stable active set."""
+    T, dt, K = f.horizon, LIMITS.dt_s, f.n_neighbors
+    td = random_instances(1, seed=0, formulation=f)
+    v = torch.tensor([[0.8, 0.0]], dtype=torch.float64)
+    nom_s = torch.tensor([[0.8 * dt * k, 0.0, 0.0] for k in range(T + 1)], dtype=torch.float64)[None]
+    td.set(keys.STATE, nom_s[:, 0].clone())
+    td.set(keys.VELOCITY, v)
+    td.set(keys.NOMINAL_STATES, nom_s)
+    td.set(keys.NOMINAL_CONTROLS, v[:, None].expand(1, T, 2).clone())
+    td.set(keys.REFERENCE_STATES, nom_s[:, 1:].clone())
+    td.set(keys.REFERENCE_CONTROLS, v[:, None].expand(1, T, 2).clone())
+    qs = torch.tensor([(1.0, 0.25), (0.5, -1.5), (-1.5, 0.4), (3.0, 3.0), (4.0, 4.0)],
+                      dtype=torch.float64)[:K]
+    diff = nom_s[:, None, 1:, :2] - qs[None, :, None]
+    dc = diff.norm(dim=-1)
+    td.set(keys.GSF_DIRECTION, diff / dc[..., None])
+    td.set(keys.GSF_DISTANCE, dc - 0.4)
+    td.set(keys.GSF_NEIGHBOR, torch.arange(K)[None])
+    td.set(keys.MPC_PARAMS, torch.tensor([[0.5, 1.0, 0.3]], dtype=torch.float64))
     return td
 
 
-@pytest.mark.parametrize("solver", ["clarabel", "moreau"])
-def test_gradcheck_params_and_gsf(solver):
-    f = Formulation()
-    td = _stable_instance(f, seed=11)
-    args = {"mode": "dense"} if SOLVERS[solver]["solver"] is None else {}
-    mod = SRLMPCModule(f, LIMITS, solver=solver, solver_args=args)
-    base = td.clone()
+_GRAD_KEYS = (keys.MPC_PARAMS, keys.GSF_DIRECTION, keys.GSF_DISTANCE)
 
-    def fn(params, direction, distance):
+
+def _outputs_fn(mod: SRLMPCModule, base: TensorDict):
+    def fn(*inputs):
         t = base.clone()
-        t.set(keys.MPC_PARAMS, params)
-        t.set(keys.GSF_DIRECTION, direction)
-        t.set(keys.GSF_DISTANCE, distance)
+        for k, v in zip(_GRAD_KEYS, inputs):
+            t.set(k, v)
         out = mod(t)
+        assert (out.get(keys.MPC_STATUS) == 0).all()
         return out.get(keys.ACTION), out.get(keys.PLAN_STATES)
 
-    inputs = tuple(td.get(k).clone().requires_grad_(True)
-                   for k in (keys.MPC_PARAMS, keys.GSF_DIRECTION, keys.GSF_DISTANCE))
-    out = fn(*inputs)
-    assert (base.get(keys.MPC_STATUS) if keys.MPC_STATUS in base.keys(True) else None) is None
-    grads = torch.autograd.grad(out[0].sum(), inputs)
-    assert any(g.abs().sum() > 0 for g in grads)
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-4, rtol=1e-3)
+    return fn
+
+
+@pytest.mark.parametrize("omega_scale", [0.0, 1.0])
+def test_gradcheck_params_and_gsf(omega_scale):
+    # moreau: its forward solve is smooth enough in the inputs for finite differences at 1e-6.
+    f = Formulation(omega_weight_scale=omega_scale)
+    base = _crafted_instance(f)
+    fn = _outputs_fn(SRLMPCModule(f, LIMITS, solver="moreau"), base)
+    inputs = tuple(base.get(k).clone().requires_grad_(True) for k in _GRAD_KEYS)
+    action, _ = fn(*inputs)
+    grads = torch.autograd.grad(action.sum(), inputs)
+    assert all(g.abs().sum() > 0 for g in grads)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("solver", ["scs", "clarabel"])
+def test_diffcp_gradients_match_moreau(solver):
+    # diffcp + SCS/Clarabel forward solutions carry ~1e-9 noise, too much for finite differences,
+    # so their (exact, mode="dense") implicit gradients are checked against gradchecked moreau.
+    f = Formulation()
+    base = _crafted_instance(f)
+    inputs = tuple(base.get(k).clone().requires_grad_(True) for k in _GRAD_KEYS)
+    ref = torch.autograd.functional.jacobian(
+        _outputs_fn(SRLMPCModule(f, LIMITS, solver="moreau"), base), inputs)
+    got = torch.autograd.functional.jacobian(
+        _outputs_fn(SRLMPCModule(f, LIMITS, solver=solver, solver_args={"mode": "dense"}), base),
+        inputs)
+    for r_out, g_out in zip(ref, got):
+        for r, g in zip(r_out, g_out):
+            torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)

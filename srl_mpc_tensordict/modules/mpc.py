@@ -51,8 +51,9 @@ __all__ = [
 # tolerances (1e-8 gap, SCS 1e-4) leave ω off by up to 1e-2; these settings meet 1e-4.
 _TIGHT_IPM = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
 SOLVERS: dict[str, dict] = {
-    # The paper's setting. Anderson acceleration off: at eps 1e-9 it stalls on some instances.
-    "scs": {"solver": None, "args": {"solve_method": "SCS", "eps_abs": 1e-9, "eps_rel": 1e-9,
+    # The paper's setting. Anderson acceleration off: at tight eps it stalls on some instances;
+    # eps 1e-9 still leaves ω off by 2e-3 on some env states, 1e-11 meets 1e-4.
+    "scs": {"solver": None, "args": {"solve_method": "SCS", "eps_abs": 1e-11, "eps_rel": 1e-11,
                                      "max_iters": 100000, "acceleration_lookback": 0}},
     # Iterative refinement to 1e-15: without it Clarabel's regularisation caps ω accuracy ~2e-4.
     "clarabel": {"solver": None, "args": {"solve_method": "Clarabel", **_TIGHT_IPM,
@@ -66,6 +67,8 @@ DEFAULT_SOLVER = "moreau"
 # Tolerance on the solver's bound satisfaction before a solution is rejected [same unit as u].
 _BOUND_TOL = 1e-3
 _COST_FACTORS = ("qr", "full")
+# diffcp options that only its derivative step accepts.
+_DERIVATIVE_ONLY_ARGS = ("mode", "n_jobs_backward", "derivative_kwargs")
 
 
 def hocbf_residual(H: torch.Tensor, gamma: float, H_c: int) -> torch.Tensor:
@@ -381,8 +384,12 @@ class SRLMPCModule(TensorDictModuleBase):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             # Options go in at construction too: moreau reads them when it builds its solver.
-            layer = CvxpyLayer(problem, parameters=params, variables=variables,
-                               solver=SOLVERS[self.solver]["solver"], solver_args=self.solver_args)
+            layer = CvxpyLayer(
+                problem, parameters=params, variables=variables,
+                solver=SOLVERS[self.solver]["solver"],
+                solver_args={k: v for k, v in self.solver_args.items()
+                             if k not in _DERIVATIVE_ONLY_ARGS},
+            )
         return layer
 
     def qp_parameters(self, x: _Inputs) -> tuple[torch.Tensor, ...]:
@@ -441,9 +448,13 @@ class SRLMPCModule(TensorDictModuleBase):
     # ------------------------------------------------------------------ solve
     def _call_layer(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """One batched layer call. Returns (u (b, 2T), ok (b,) bool)."""
+        args = self.solver_args
+        if not (torch.is_grad_enabled() and any(p.requires_grad for p in params)):
+            # diffcp's solve-only path hands every option to the solver, which rejects these.
+            args = {k: v for k, v in args.items() if k not in _DERIVATIVE_ONLY_ARGS}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sol = self._layer(*params, solver_args=self.solver_args)
+            sol = self._layer(*params, solver_args=args)
         u = sol[0]
         ok = torch.isfinite(u).all(-1)
         if self.solver == "moreau":
