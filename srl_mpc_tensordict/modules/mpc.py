@@ -32,15 +32,15 @@ from srl_mpc_tensordict import keys
 from srl_mpc_tensordict.config import Formulation, RobotLimits
 
 __all__ = [
-    "SOLVERS",
     "DEFAULT_SOLVER",
+    "SOLVERS",
     "SRLMPCModule",
-    "hocbf_residual",
-    "safety_affine",
-    "linearize_unicycle",
-    "condense",
-    "unicycle_rollout",
     "brake_controls",
+    "condense",
+    "hocbf_residual",
+    "linearize_unicycle",
+    "safety_affine",
+    "unicycle_rollout",
 ]
 
 # Solver backends, all through cvxpylayers. ``solver`` is the CvxpyLayer ``solver`` argument (None =
@@ -471,8 +471,9 @@ class SRLMPCModule(TensorDictModuleBase):
         """Batched solve that never raises: on an exception, retry robot by robot."""
         try:
             return self._call_layer(params)
-        except Exception:  # noqa: BLE001 - any solver error must end in the fallback, not a crash
-            pass
+        except Exception as err:  # noqa: BLE001 - any solver error must end in the fallback
+            warnings.warn(f"SRLMPCModule: batched {self.solver} solve failed ({err!r}); "
+                          "retrying robot by robot", RuntimeWarning, stacklevel=2)
         us, oks = [], []
         n_u = 2 * self.formulation.horizon
         for i in range(params[0].shape[0]):
