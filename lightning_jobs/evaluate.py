@@ -43,6 +43,9 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if (args.perturbation is None) != (args.level is None):
+        raise SystemExit("evaluate.py: --perturbation and --level go together (got "
+                         f"--perturbation={args.perturbation!r}, --level={args.level!r})")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation import evaluate
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
@@ -55,6 +58,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     command = "python lightning_jobs/evaluate.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     rows = []
+    extra = ("perturbation", "level") if args.perturbation else ()
     run = None
     if not args.no_mlflow:
         import mlflow
@@ -89,7 +93,7 @@ def main(argv=None):
                                         if isinstance(v, (int, float))})
                     for g in gifs:
                         mlflow.log_artifact(str(g), "gifs")
-                write_csv(rows, out / "results.csv")
+                write_csv(rows, out / "results.csv", extra=extra)
         (out / "results.md").write_text(results_markdown(rows, "Evaluation", command)
                                          + f"\nWall time: {time.time() - t_start:.0f} s\n")
         outcome_bars(rows, out / "outcomes.png")

@@ -58,6 +58,10 @@ class PolygonCrowdEnv(EnvBase):
     """
 
     batch_locked = True
+    # Optional perception model (envs/perturbations.py): a callable
+    # (env, robot_world (B,N,T+1,V,2), nominal_states (B,N,T+1,3), active (B,N)) -> GSF that
+    # replaces the exact GSFs the controller observes; the simulator itself stays exact.
+    observation_noise = None
 
     def __init__(
         self,
@@ -495,10 +499,13 @@ class PolygonCrowdEnv(EnvBase):
         nom_s, nom_u = self.nominal()
         active = ~(self._arrived | self._collided)
         robot_world = to_world(self._foot[:, :, None], nom_s)
-        gsf = compute_gsf(robot_world, self._foot, nom_s,
-                          self._obstacles if self.n_obstacles else None, active,
-                          n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                          obstacle_geoms=self._obstacle_geoms)
+        if self.observation_noise is not None:
+            gsf = self.observation_noise(self, robot_world, nom_s, active)
+        else:
+            gsf = compute_gsf(robot_world, self._foot, nom_s,
+                              self._obstacles if self.n_obstacles else None, active,
+                              n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
+                              obstacle_geoms=self._obstacle_geoms)
         ref_s, ref_u = self.reference(gsf)
         f32 = lambda x: x.to(torch.float32)  # noqa: E731
         obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)

@@ -59,13 +59,20 @@ def success_vs_n(rows: list[dict], path: str | Path) -> Path:
 
 
 def success_vs_level(rows: list[dict], path: str | Path) -> Path:
-    """Robustness: success vs level, one panel per perturbation."""
+    """Robustness: success vs level, one panel per perturbation, the paper's srl_mpc (dashed)."""
+    from .tables import PAPER_ROBUST
+
     plt = _plt()
     kinds = list(dict.fromkeys(r["perturbation"] for r in rows))
     fig, axes = plt.subplots(1, len(kinds), figsize=(3.4 * len(kinds), 3.0), squeeze=False)
     for ax, kind in zip(axes[0], kinds):
-        sub = [r for r in rows if r["perturbation"] == kind]
-        ax.plot([float(r["level"]) for r in sub], [r["success"] for r in sub], "o-")
+        sub = sorted((r for r in rows if r["perturbation"] == kind), key=lambda r: float(r["level"]))
+        ax.plot([float(r["level"]) for r in sub], [r["success"] for r in sub], "o-",
+                label=sub[0]["controller"])
+        paper = sorted((lv, s) for (k, lv), s in PAPER_ROBUST.items() if k == kind)
+        ax.plot([lv for lv, _ in paper], [s for _, s in paper], "k--", lw=1, alpha=0.6,
+                label="paper srl_mpc")
+        ax.legend(fontsize=7)
         ax.set_title(kind, fontsize=9)
         ax.set_ylim(-2, 102)
         ax.set_xlabel("σ [m]" if kind == "noise" else "K [steps]")

@@ -82,12 +82,14 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
 
 
 def robustness_markdown(rows: list[dict], command: str | None = None) -> str:
-    """Paper Table robustness_results layout: a row per perturbation, a column per level."""
+    """Paper Table robustness_results layout: a table per perturbation, a column per level
+    (σ [m] or K [steps]), a row per controller; cells "success (paper) / C collision" in %."""
     lines = ["# Robustness (success %, paper in brackets)", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
     for kind in ("noise", "action_delay", "param_delay"):
-        sub = [r for r in rows if r.get("perturbation") == kind]
+        sub = sorted((r for r in rows if r.get("perturbation") == kind),
+                     key=lambda r: float(r["level"]))
         if not sub:
             continue
         levels = [r["level"] for r in sub]
