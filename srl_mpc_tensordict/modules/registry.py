@@ -52,7 +52,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
             :class:`Formulation` (MPC controllers only).
         **overrides: any ``Formulation`` field (e.g. ``rho_obs=1000``); ``w_p``, ``w_u``,
             ``d_safe`` for the fixed-parameter MPCs; ``solver``, ``solver_args``, ``limits``;
-            ``checkpoint`` for ``srl_mpc``; constructor keywords for the baselines.
+            ``checkpoint`` for ``srl_mpc`` (default: the shipped policy); constructor keywords for the baselines.
 
     Returns:
         A :class:`Controller` (a ``TensorDictSequential``) writing ``("agents","action")``.
@@ -76,13 +76,17 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
     if name == "dist_mpc":
         f_fields.setdefault("penalty", "distance")
-    form = _formulation(formulation, f_fields)
     mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args") if k in overrides}
     if name == "srl_mpc":
         from ..policy import load_srl_mpc
 
-        return load_srl_mpc(overrides.pop("checkpoint", None), formulation=form, limits=limits,
-                            **mpc_kw, **overrides)
+        checkpoint = overrides.pop("checkpoint", None)
+        if overrides:
+            raise ValueError(f"make_controller('srl_mpc'): unknown options {sorted(overrides)}")
+        # formulation None = the one stored in the checkpoint (what the policy was trained with).
+        return load_srl_mpc(checkpoint, formulation=formulation, limits=limits, **mpc_kw,
+                            **f_fields)
+    form = _formulation(formulation, f_fields)
     lam = {k: overrides.pop(k) for k in ("w_p", "w_u", "d_safe") if k in overrides}
     if name == "rule_mpc":
         base = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), RULE_BASE_PARAMS))

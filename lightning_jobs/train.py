@@ -1,0 +1,190 @@
+#!/usr/bin/env python
+"""Train the SRL-MPC parameter policy with PPO (TorchRL collectors + loss, Lightning, MLflow).
+
+    python lightning_jobs/train.py                                  # the paper's settings (10⁷ frames)
+    python lightning_jobs/train.py --frames 200000 --val-every 50   # a short run
+    python lightning_jobs/train.py --config my.yaml --num-envs 16   # YAML fields, flags override
+    python lightning_jobs/train.py --resume                         # continue outputs/train (same MLflow run)
+
+Every TrainConfig field is a flag (see below). MLflow: ``--tracking-uri`` > ``$MLFLOW_TRACKING_URI`` >
+``sqlite:///mlflow.db`` in the working directory. Outputs under ``--out-dir``: ``checkpoints/``
+(Lightning, resumable), ``policy.pt`` / ``best_policy.pt`` (the deployable policy files that
+``make_controller("srl_mpc", checkpoint=...)`` loads), ``artifacts/`` (GIF, reactive-pair plot).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path as _Path
+
+# This folder holds a job named profile.py; keep it from shadowing the stdlib `profile` module
+# (cProfile imports it) when a job here runs as a script.
+sys.path[:] = [p for p in sys.path if _Path(p or ".").resolve() != _Path(__file__).resolve().parent]
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None):
+    from srl_mpc_tensordict.training.config import build_parser, config_from_args
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="YAML file of TrainConfig fields")
+    p.add_argument("--resume", nargs="?", const="last", default=None,
+                   help="resume from a Lightning checkpoint (default: <out-dir>/checkpoints/last.ckpt)")
+    p.add_argument("--export", help="also copy the best (else final) policy file to this path")
+    build_parser(p)
+    args = p.parse_args(argv)
+    return args, config_from_args(args, args.config)
+
+
+def resolve_resume(resume: str | None, out_dir: Path) -> Path | None:
+    if resume is None:
+        return None
+    path = out_dir / "checkpoints" / "last.ckpt" if resume == "last" else Path(resume)
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume={resume!r}: checkpoint {str(path)!r} does not exist "
+                                f"(train first, or pass the path of a .ckpt file)")
+    return path
+
+
+def main(argv=None):
+    args, cfg = parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))
+    import warnings
+
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    # We checkpoint after each PPO update on purpose (resume continues from the updated weights).
+    warnings.filterwarnings("ignore", message="Using ModelCheckpoint with manual optimization")
+    warnings.filterwarnings("ignore", message=".*isinstance\\(treespec, LeafSpec\\)")
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    from srl_mpc_tensordict.evaluation.tables import results_markdown
+    from srl_mpc_tensordict.policy import save_policy_checkpoint
+    from srl_mpc_tensordict.render import save_gif
+    from srl_mpc_tensordict.tracking import artifact_root, get_experiment_id, tracking_uri
+    from srl_mpc_tensordict.training.artifacts import (
+        deploy_controller,
+        plot_reactive_pair,
+        reactive_pair_trace,
+        validate,
+    )
+    from srl_mpc_tensordict.training.ppo import PPOModule
+
+    out = Path(cfg.out_dir)
+    ckpt_path = resolve_resume(args.resume, out)
+    (out / "artifacts").mkdir(parents=True, exist_ok=True)
+    pl.seed_everything(cfg.seed, workers=True, verbose=False)
+    module = PPOModule(cfg)
+
+    uri = tracking_uri(cfg.tracking_uri)
+    get_experiment_id(cfg.experiment, uri)
+    run_id = None
+    if ckpt_path is not None:
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False).get("srl_mpc", {})
+        run_id = state.get("mlflow_run_id")
+        print(f"resuming from {ckpt_path} (frames {state.get('frames_done', 0):,}, "
+              f"MLflow run {run_id})")
+    logger = MLFlowLogger(experiment_name=cfg.experiment, run_name=cfg.run_name or "ppo",
+                          tracking_uri=uri, artifact_location=artifact_root(uri), run_id=run_id,
+                          log_model=False)
+    module.mlflow_run_id = logger.run_id
+    client, rid = logger.experiment, logger.run_id
+    command = "python lightning_jobs/train.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    if ckpt_path is None:
+        logger.log_hyperparams({**cfg.to_dict(), **{f"formulation.{k}": v for k, v in
+                                                     vars(module.formulation).items()}})
+        client.set_tag(rid, "command", command)
+    else:
+        client.set_tag(rid, f"resume.{int(time.time())}", command)
+
+    last_val: dict = {}
+
+    def export(path: Path) -> Path:
+        summary = {"frames": module.frames_done, "batches": module.batches_done,
+                   "wall_time_s": round(module.wall_s, 1), "validation": last_val,
+                   "best_val_success": module.best_val_success, "mlflow_run_id": rid,
+                   "command": command}
+        return save_policy_checkpoint(path, module.networks, module.formulation, module.limits,
+                                      module.param_space, summary=summary, config=cfg.to_dict())
+
+    def on_validate(mod):
+        res = validate(mod, record=False)
+        s = res.summary
+        last_val.clear()
+        last_val.update({k: s[k] for k in ("success", "collision", "timeout", "speed_mean",
+                                           "time_mean", "episodes", "seed", "robots")})
+        logger.log_metrics({f"val/{k}": float(s[k]) for k in ("success", "collision", "timeout",
+                                                               "speed_mean", "time_mean")},
+                           step=mod.batches_done)
+        client.log_text(rid, results_markdown([s]), f"validation/batch_{mod.batches_done:06d}.md")
+        print(f"\n[val @ {mod.frames_done:,} frames] success/collision/timeout = "
+              f"{s['success']:.0f}/{s['collision']:.0f}/{s['timeout']:.0f} % "
+              f"(N={cfg.val_robots}, {cfg.val_episodes} episodes, seed {cfg.val_seed})")
+        if s["success"] >= mod.best_val_success:
+            mod.best_val_success = float(s["success"])
+            export(out / "best_policy.pt")
+
+    module.val_callback = on_validate
+    steps_per_batch = cfg.epochs * module.n_minibatches  # optimizer steps (Lightning global_step)
+    checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="batch{step}",
+                                 every_n_train_steps=cfg.ckpt_every * steps_per_batch,
+                                 save_last=True, save_top_k=1)
+    trainer = pl.Trainer(
+        accelerator="cpu", devices=1, max_epochs=-1,
+        max_steps=cfg.total_batches * steps_per_batch, logger=logger, callbacks=[checkpoint],
+        enable_progress_bar=False, enable_model_summary=False, log_every_n_steps=1,
+        num_sanity_val_steps=0, limit_val_batches=0,
+    )
+    print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
+          f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
+          f"{cfg.steps_per_batch} steps); MLflow {uri} run {rid}")
+    trainer.fit(module, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
+
+    # Final validation (with a recorded episode for the GIF), exports and artifacts.
+    res = validate(module, record=True) if cfg.val_every else None
+    if res is not None:
+        s = res.summary
+        last_val.update({k: s[k] for k in ("success", "collision", "timeout", "speed_mean",
+                                           "time_mean", "episodes", "seed", "robots")})
+        if res.frames:
+            gif = save_gif(next(iter(res.frames.values())), out / "artifacts" / "validation.gif", every=2)
+            client.log_artifact(rid, str(gif), "media")
+        if s["success"] >= module.best_val_success:
+            module.best_val_success = float(s["success"])
+            export(out / "best_policy.pt")
+    final = export(out / "policy.pt")
+    module.networks.eval()
+    trace = reactive_pair_trace(deploy_controller(module))
+    plot = plot_reactive_pair(trace, out / "artifacts" / "reactive_pair_parameters.png")
+    for path, where in ((final, "policy"), (out / "best_policy.pt", "policy"), (plot, "media"),
+                        (out / "checkpoints" / "last.ckpt", "checkpoints")):
+        if Path(path).is_file():
+            client.log_artifact(rid, str(path), where)
+    summary = {"frames": module.frames_done, "wall_time_s": round(module.wall_s, 1),
+               "fps": module.frames_done / max(module.wall_s, 1e-9), "validation": last_val,
+               "best_val_success": module.best_val_success, "mlflow_run_id": rid}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    client.log_artifact(rid, str(out / "summary.json"))
+    if args.export:
+        src = out / "best_policy.pt" if (out / "best_policy.pt").is_file() else final
+        Path(args.export).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, args.export)
+        print(f"exported {src} -> {args.export}")
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

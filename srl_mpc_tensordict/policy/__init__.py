@@ -1,0 +1,208 @@
+"""The learned part of SRL-MPC: the Δλ policy, its critic, and the shipped checkpoint.
+
+``make_srl_mpc_policy`` builds the collection pipeline ``actor → ParameterUpdate → SRLMPCModule`` (one
+``TensorDictSequential``) and the modules PPO needs; ``load_srl_mpc`` turns a checkpoint into the
+``srl_mpc`` controller (deterministic actor: the mode of the squashed Gaussian).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    InteractionType,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+    set_interaction_type,
+)
+from torch import nn
+from torchrl.modules import ProbabilisticActor, TanhNormal
+
+from .. import keys as K
+from ..config import Formulation, ParamSpace, RobotLimits
+from .networks import ActorHead, CriticHead, GSFEncoder
+
+FEATURE = (K.AGENTS, "feature")  # (*batch, 36) shared encoder output
+LOC = (K.AGENTS, "loc")  # (*batch, 3) pre-tanh location of Δλ
+SCALE = (K.AGENTS, "scale")  # (*batch, 3) pre-tanh scale of Δλ
+LOG_PROB = (K.AGENTS, "delta_params_log_prob")  # (*batch,) log π(Δλ | o)
+VALUE = (K.AGENTS, "state_value")  # (*batch, 1) V(o)
+
+CHECKPOINT_FORMAT = "srl-mpc-policy/1"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "srl_mpc.pt"
+
+
+class PolicyNetworks(nn.Module):
+    """All trainable weights: the shared GSF encoder, the actor head and the critic head."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = GSFEncoder()
+        self.actor = ActorHead(self.encoder.out_dim)
+        self.critic = CriticHead(self.encoder.out_dim)
+
+
+@dataclass
+class SRLMPCPolicy:
+    """What :func:`make_srl_mpc_policy` returns.
+
+    Attributes:
+        pipeline: ``actor → ParameterUpdate → SRLMPCModule`` (collection; samples Δλ).
+        actor: probabilistic actor writing ``("agents","delta_params")`` and its log-prob.
+        critic: value module writing ``("agents","state_value")``.
+        networks: the weights (``state_dict`` of a checkpoint).
+        mpc: the ``SRLMPCModule`` of the pipeline.
+    """
+
+    pipeline: TensorDictSequential
+    actor: ProbabilisticActor
+    critic: TensorDictSequential
+    networks: PolicyNetworks
+    mpc: TensorDictModuleBase
+
+
+def make_srl_mpc_policy(
+    formulation: Formulation | None = None,
+    limits: RobotLimits | None = None,
+    params: ParamSpace | None = None,
+    networks: PolicyNetworks | None = None,
+    solver: str | None = None,
+    solver_args: dict | None = None,
+) -> SRLMPCPolicy:
+    """Build the SRL-MPC policy pipeline and the modules ``ClipPPOLoss`` needs.
+
+    The actor reads ``("agents","observation","gsf")`` (*batch, 3, K, T) and
+    ``("agents","observation","self")`` (*batch, 4) and samples Δλ from a TanhNormal over the
+    increment bounds of ``params`` (SPEC §5); ``ParameterUpdate`` applies λ ← clip(λ + Δλ, Λ) to
+    ``("agents","mpc_params")``; the MPC writes ``("agents","action")``.
+    """
+    from ..modules.mpc import DEFAULT_SOLVER, SRLMPCModule
+    from ..modules.params import ParameterUpdate
+
+    params = params or ParamSpace()
+    networks = networks or PolicyNetworks()
+    encoder = TensorDictModule(networks.encoder, in_keys=[K.OBS_GSF, K.OBS_SELF], out_keys=[FEATURE])
+    head = TensorDictModule(networks.actor, in_keys=[FEATURE], out_keys=[LOC, SCALE])
+    actor = ProbabilisticActor(
+        TensorDictSequential(encoder, head),
+        in_keys={"loc": LOC, "scale": SCALE},
+        out_keys=[K.DELTA_PARAMS],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": torch.tensor(params.delta_low),
+                             "high": torch.tensor(params.delta_high)},
+        return_log_prob=True,
+        log_prob_key=LOG_PROB,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+    critic = TensorDictSequential(
+        encoder, TensorDictModule(networks.critic, in_keys=[FEATURE], out_keys=[VALUE])
+    )
+    mpc = SRLMPCModule(formulation, limits, solver or DEFAULT_SOLVER, solver_args)
+    pipeline = TensorDictSequential(actor, ParameterUpdate(params), mpc)
+    return SRLMPCPolicy(pipeline, actor, critic, networks, mpc)
+
+
+class DeterministicActor(TensorDictModuleBase):
+    """Runs a probabilistic actor at its deterministic setting (the squashed mode) for deployment."""
+
+    def __init__(self, actor: ProbabilisticActor):
+        super().__init__()
+        self.actor = actor
+        self.in_keys, self.out_keys = actor.in_keys, actor.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            return self.actor(tensordict)
+
+
+def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,
+                           limits: RobotLimits, params: ParamSpace, summary: dict | None = None,
+                           config: dict | None = None) -> Path:
+    """Write weights + the configuration they were trained with (+ a training summary)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({
+        "format": CHECKPOINT_FORMAT,
+        "state_dict": {k: v.detach().cpu() for k, v in networks.state_dict().items()},
+        "formulation": dataclasses.asdict(formulation),
+        "limits": dataclasses.asdict(limits),
+        "params": {k: list(v) for k, v in dataclasses.asdict(params).items()},
+        "summary": summary or {},
+        "config": config or {},
+    }, path)
+    return path
+
+
+def read_policy_checkpoint(path=None) -> dict:
+    """Load and validate a policy checkpoint; clear errors for a missing or foreign file."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"srl_mpc checkpoint={str(path)!r} does not exist; train one with "
+            "`python lightning_jobs/train.py` or pass checkpoint=<path to a .pt policy file>"
+        )
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise ValueError(f"srl_mpc checkpoint={str(path)!r} is not a readable torch file: {err}") from err
+    fmt = ckpt.get("format") if isinstance(ckpt, dict) else None
+    if fmt != CHECKPOINT_FORMAT:
+        raise ValueError(f"srl_mpc checkpoint={str(path)!r} has format={fmt!r}; expected "
+                         f"{CHECKPOINT_FORMAT!r} (a Lightning .ckpt? export it with "
+                         "lightning_jobs/train.py --export)")
+    return ckpt
+
+
+def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
+                 limits: RobotLimits | None = None, solver: str | None = None,
+                 solver_args: dict | None = None, **formulation_fields):
+    """The ``srl_mpc`` controller from a checkpoint (default: the shipped policy).
+
+    ``formulation`` None uses the formulation the policy was trained with (stored in the
+    checkpoint); a preset name or :class:`Formulation` overrides it, as do single fields.
+    """
+    from ..modules.registry import Controller
+
+    ckpt = read_policy_checkpoint(checkpoint)
+    if isinstance(formulation, Formulation):
+        form = formulation
+    elif formulation in (None, "trained"):
+        known = {f.name for f in dataclasses.fields(Formulation)}
+        form = Formulation(**{k: v for k, v in ckpt["formulation"].items() if k in known})
+    else:
+        form = Formulation.preset(formulation)
+    if formulation_fields:
+        form = form.replace(**formulation_fields)
+    limits = limits or RobotLimits(**ckpt["limits"])
+    params = ParamSpace(**{k: tuple(v) for k, v in ckpt["params"].items()})
+    networks = PolicyNetworks()
+    try:
+        networks.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as err:
+        raise ValueError(f"srl_mpc checkpoint={str(checkpoint or DEFAULT_CHECKPOINT)!r} does not "
+                         f"match the policy networks: {err}") from err
+    networks.eval()
+    pol = make_srl_mpc_policy(form, limits, params, networks, solver, solver_args)
+    from ..modules.params import ParameterUpdate
+
+    ctrl = Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(params), pol.mpc,
+                      formulation=form)
+    ctrl.checkpoint = ckpt
+    return ctrl
+
+
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "DeterministicActor",
+    "PolicyNetworks",
+    "SRLMPCPolicy",
+    "load_srl_mpc",
+    "make_srl_mpc_policy",
+    "read_policy_checkpoint",
+    "save_policy_checkpoint",
+]

@@ -1,0 +1,98 @@
+"""Validation and artifacts of a training run: held-out table, rollout GIF, reactive-pair plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import keys as K
+
+
+def deploy_controller(module):
+    """The current policy as an ``srl_mpc`` controller (deterministic actor) sharing its weights."""
+    from ..modules.params import ParameterUpdate
+    from ..modules.registry import Controller
+    from ..policy import DeterministicActor
+
+    pol = module.policy
+    return Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(module.param_space),
+                      pol.mpc, formulation=module.formulation)
+
+
+def validate(module, record: bool = False):
+    """Evaluate the current policy on ``val_episodes`` worlds of its own seed family."""
+    from ..evaluation import evaluate
+
+    cfg = module.cfg
+    was_training = module.networks.training
+    module.networks.eval()
+    try:
+        res = evaluate(deploy_controller(module), scenario=cfg.scenario, n_robots=cfg.val_robots,
+                       episodes=cfg.val_episodes, seed=cfg.val_seed,
+                       num_envs=min(cfg.val_episodes, 16), record=[0] if record else None,
+                       progress=False)
+    finally:
+        module.networks.train(was_training)
+    return res
+
+
+HEAD_ON_PAIR = [
+    {"start": [2.0, 5.05, 0.0], "goal": [8.0, 5.0],
+     "footprint": [[0.3, 0.0], [0.1, 0.25], [-0.25, 0.2], [-0.25, -0.2], [0.1, -0.25]]},
+    {"start": [8.0, 4.95, np.pi], "goal": [2.0, 5.0],
+     "footprint": [[0.25, -0.25], [0.25, 0.25], [-0.25, 0.25], [-0.25, -0.25]]},
+]
+
+
+def reactive_pair_trace(controller, steps: int = 120) -> dict:
+    """Roll a head-on pair and record λ and the nearest distance per step (paper fig.
+    app_reactive_pair_parameters). Returns arrays (steps, 2) keyed w_p, w_u, d_safe, nearest."""
+    from ..envs import make_env
+
+    env = make_env("custom", robots=HEAD_ON_PAIR, formulation=controller.formulation)
+    td = env.reset()
+    if hasattr(controller, "reset"):
+        controller.reset()
+    trace = {k: [] for k in ("w_p", "w_u", "d_safe", "nearest")}
+    from torchrl.envs.utils import step_mdp
+
+    for _ in range(steps):
+        with torch.no_grad():
+            td = controller(td)
+            td = env.step(td)
+        lam = td.get(K.MPC_PARAMS)[0].double().numpy()
+        for i, k in enumerate(("w_p", "w_u", "d_safe")):
+            trace[k].append(lam[:, i])
+        trace["nearest"].append(td.get(("next",) + K.NEAREST_DISTANCE)[0, :, 0].double().numpy())
+        if bool(td.get(("next", "done")).all()):
+            break
+        td = step_mdp(td)
+    return {k: np.stack(v) for k, v in trace.items()}
+
+
+def plot_reactive_pair(trace: dict, path) -> Path:
+    """Four stacked panels (w_p, w_u, d_safe, nearest distance) against time for both robots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t = np.arange(len(trace["nearest"])) * 0.1
+    fig, axes = plt.subplots(4, 1, figsize=(6, 7), sharex=True)
+    labels = {"w_p": "$w_p$", "w_u": "$w_u$", "d_safe": "$d_{safe}$ [m]", "nearest": "nearest [m]"}
+    for ax, key in zip(axes, ("w_p", "w_u", "d_safe", "nearest")):
+        for r in range(trace[key].shape[1]):
+            ax.plot(t, np.minimum(trace[key][:, r], 5.0), label=f"robot {r}")
+        ax.set_ylabel(labels[key])
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle("SRL-MPC parameters of a head-on pair")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,143 @@
+"""Training configuration: one flat dataclass whose defaults are the paper's (SPEC §2, §5).
+
+Every field is a command-line flag of ``lightning_jobs/train.py`` (``--frames-per-batch 1000``) and a
+key of the optional YAML file (``--config FILE``); flags override the file, the file overrides the
+defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+
+@dataclass
+class TrainConfig:
+    """PPO on the polygon crowd (frames = robot steps).
+
+    Attributes (units in brackets):
+        frames: total robot-frames to train on (paper 10⁷).
+        frames_per_batch: robot-frames per collected batch (paper 1000).
+        minibatch: robot-frames per PPO minibatch (paper 500); epochs: passes per batch (paper 3).
+        gamma, gae_lambda: discount and GAE λ (0.99, 0.95).
+        clip_epsilon, entropy_coeff, critic_coeff: ClipPPOLoss coefficients (0.2, 0.01, 1.0).
+        lr, max_grad_norm: Adam learning rate and gradient clip norm (3e-4, 1.0).
+        scenario, n_robots, num_envs: training worlds (random_polygon, 15 robots) batched per env.
+        seed: training seed (0; evaluation uses 100, validation ``val_seed``).
+        collector: ``"sync"`` (one process, ``torchrl.collectors.Collector``) or ``"multisync"``
+            (``MultiSyncCollector`` with ``workers`` processes, one thread each).
+        formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend.
+        val_every: validate every this many batches (0 = never); val_episodes, val_robots,
+            val_seed: validation episodes on their own seed family (never seed 100).
+        ckpt_every: Lightning checkpoint every this many batches (resume points).
+        out_dir: checkpoints, exported policies and artifacts; tracking_uri, experiment, run_name:
+            MLflow (default ``sqlite:///mlflow.db`` in the working directory).
+        threads: torch threads of the main process (1: on 2 shared cores, intra-op threads of
+            the tiny networks and the env ops cost more in contention than they gain).
+    """
+
+    frames: int = 10_000_000
+    frames_per_batch: int = 1000
+    minibatch: int = 500
+    epochs: int = 3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 1.0
+    lr: float = 3e-4
+    max_grad_norm: float = 1.0
+    scenario: str = "random_polygon"
+    n_robots: int = 15
+    num_envs: int = 8
+    seed: int = 0
+    collector: str = "sync"
+    workers: int = 2
+    formulation: str = "default"
+    solver: str = "moreau"
+    val_every: int = 200
+    val_episodes: int = 16
+    val_robots: int = 15
+    val_seed: int = 1000
+    ckpt_every: int = 20
+    out_dir: str = "outputs/train"
+    tracking_uri: str | None = None
+    experiment: str = "srl-mpc-train"
+    run_name: str | None = None
+    threads: int = 1
+
+    def __post_init__(self):
+        positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
+                    "workers", "ckpt_every", "threads", "val_episodes", "val_robots")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 1")
+        if self.collector not in ("sync", "multisync"):
+            raise ValueError(f"TrainConfig: collector={self.collector!r} is not allowed; "
+                             "allowed: 'sync', 'multisync'")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
+        if self.val_seed == 100:
+            raise ValueError("TrainConfig: val_seed=100 is the test seed; pick another family")
+        if self.val_every < 0:
+            raise ValueError(f"TrainConfig: val_every={self.val_every} must be >= 0")
+
+    @property
+    def steps_per_batch(self) -> int:
+        """World steps per collected batch: ceil(frames_per_batch / (num_envs · n_robots))."""
+        per_step = self.num_envs * self.n_robots
+        return -(-self.frames_per_batch // per_step)
+
+    @property
+    def robot_frames_per_batch(self) -> int:
+        return self.steps_per_batch * self.num_envs * self.n_robots
+
+    @property
+    def total_batches(self) -> int:
+        return -(-self.frames // self.robot_frames_per_batch)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """An argparse parser with one flag per :class:`TrainConfig` field (default from the class)."""
+    p = parser or argparse.ArgumentParser()
+    for f in fields(TrainConfig):
+        default = f.default
+        kind = type(default) if default is not None else str
+        help_ = f"default: {default!r}"
+        p.add_argument(_flag(f.name), dest=f.name, type=kind, default=None, help=help_)
+    return p
+
+
+def config_from_args(args: argparse.Namespace, config_file: str | None = None) -> TrainConfig:
+    """Defaults ← YAML file ← flags given on the command line."""
+    values: dict = {}
+    if config_file:
+        import yaml
+
+        path = Path(config_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"--config={config_file!r} does not exist")
+        loaded = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"--config={config_file!r} must hold a mapping of TrainConfig fields")
+        known = {f.name for f in fields(TrainConfig)}
+        unknown = sorted(set(loaded) - known)
+        if unknown:
+            raise ValueError(f"--config={config_file!r}: unknown fields {unknown}; allowed: "
+                             f"{sorted(known)}")
+        values.update(loaded)
+    for f in fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if v is not None:
+            values[f.name] = v
+    return TrainConfig(**values)

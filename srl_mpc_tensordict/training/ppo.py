@@ -1,0 +1,291 @@
+"""PPO for the SRL-MPC parameter policy as a Lightning module fed by TorchRL collectors.
+
+Data flow per batch: a TorchRL collector (``Collector`` in-process, or a ``MultiSyncCollector``)
+rolls the pipeline ``actor → ParameterUpdate → SRLMPCModule`` in training worlds under ``no_grad``
+(PPO needs no gradient through the MPC) → GAE (γ, λ) on the multi-agent keys → advantages
+normalised per robot slot over (world, time) on active frames only (not across the agent dimension)
+→ frames of parked or inactive robots dropped → ``ClipPPOLoss`` epochs over minibatches with
+manual optimisation (Adam, gradient clip by norm).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections import deque
+
+import lightning.pytorch as pl
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch.utils.data import IterableDataset
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from .. import keys as K
+from ..config import Formulation, ParamSpace, RobotLimits
+from ..policy import LOG_PROB, VALUE, PolicyNetworks, make_srl_mpc_policy
+from .config import TrainConfig
+
+EPISODE_RETURN = (K.AGENTS, "episode_return")  # (*batch, 1) running per-robot return
+ADVANTAGE = (K.AGENTS, "advantage")
+VALUE_TARGET = (K.AGENTS, "value_target")
+_LOSS_KEYS = [K.OBS_GSF, K.OBS_SELF, K.DELTA_PARAMS, LOG_PROB, ADVANTAGE, VALUE_TARGET, VALUE]
+
+
+def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int):
+    """Training worlds (``mode="training"``: per-robot respawn, parked arrivals) with a per-robot
+    running return."""
+    from torchrl.envs import RewardSum
+
+    from ..envs import make_env
+
+    return make_env(cfg.scenario, n_robots=cfg.n_robots, num_envs=cfg.num_envs, seed=seed,
+                    mode="training", formulation=formulation,
+                    transforms=[RewardSum(in_keys=[K.REWARD], out_keys=[EPISODE_RETURN],
+                                          reset_keys=[K.RESET])])
+
+
+def active_mask(batch: TensorDictBase) -> torch.Tensor:
+    """(*batch, N) bool: the robot was active (neither arrived nor stopped) when it acted."""
+    return batch.get(K.ACTIVE)[..., 0]
+
+
+def normalize_advantage(adv: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Standardise ``adv`` (E, T, N, 1) per robot slot n over (E, T), using masked frames only.
+
+    Statistics are not pooled across the agent dimension (issue: "advantage normalisation not
+    across the agent dimension"); a slot with < 2 active frames is only centred.
+    """
+    m = mask[..., None].to(adv.dtype)
+    count = m.sum((0, 1), keepdim=True)
+    mean = (adv * m).sum((0, 1), keepdim=True) / count.clamp_min(1)
+    var = ((adv - mean).square() * m).sum((0, 1), keepdim=True) / (count - 1).clamp_min(1)
+    std = torch.where(count > 1, var.sqrt(), torch.ones_like(var))
+    return (adv - mean) / (std + eps)
+
+
+def flatten_active(batch: TensorDictBase) -> TensorDictBase:
+    """Robot frames of active robots only, as a flat ``TensorDict`` with ``"agents"`` keys
+    (batch [M]); inactive frames carry no gradient because they are not in it."""
+    agents = batch.get(K.AGENTS).select(*[k[1:] for k in _LOSS_KEYS])
+    mask = active_mask(batch)
+    flat = agents[mask]
+    return TensorDict({K.AGENTS: flat}, batch_size=flat.batch_size)
+
+
+class CollectorDataset(IterableDataset):
+    """Yields one collected batch (a TensorDict, batch [E, T]) per item from a TorchRL collector
+    built lazily in the training process."""
+
+    def __init__(self, make_collector):
+        super().__init__()
+        self.make_collector = make_collector
+        self.collector = None
+
+    def __iter__(self):
+        self.collector = self.make_collector()
+        try:
+            yield from self.collector
+        finally:
+            self.collector.shutdown()
+
+
+class PPOModule(pl.LightningModule):
+    """SRL-MPC PPO (SPEC §5) with manual optimisation.
+
+    State saved in Lightning checkpoints besides weights/optimizer: frames done, batches done,
+    accumulated wall time, restarts, best validation success and the MLflow run id.
+    """
+
+    def __init__(self, cfg: TrainConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.automatic_optimization = False
+        self.save_hyperparameters(cfg.to_dict())
+        self.formulation = Formulation.preset(cfg.formulation)
+        self.limits = RobotLimits()
+        self.param_space = ParamSpace()
+        self.networks = PolicyNetworks()
+        self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
+                                          self.networks, cfg.solver)
+        self.loss = ClipPPOLoss(
+            self.policy.actor, self.policy.critic, clip_epsilon=cfg.clip_epsilon,
+            entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+            normalize_advantage=False, functional=False,
+        )
+        self.loss.set_keys(action=K.DELTA_PARAMS, sample_log_prob=LOG_PROB, value=VALUE,
+                           advantage=ADVANTAGE, value_target=VALUE_TARGET, reward=K.REWARD,
+                           done=K.DONE, terminated=K.TERMINATED)
+        self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.policy.critic,
+                       average_gae=False)
+        self.gae.set_keys(advantage=ADVANTAGE, value_target=VALUE_TARGET, value=VALUE,
+                          reward=K.REWARD, done=K.DONE, terminated=K.TERMINATED)
+        self.frames_done = 0
+        self.batches_done = 0
+        self.wall_s = 0.0
+        self.restarts = 0
+        self.best_val_success = -1.0
+        self.mlflow_run_id: str | None = None
+        self.n_minibatches = max(1, math.ceil(cfg.frames_per_batch / cfg.minibatch))
+        self._recent = deque(maxlen=20)  # (arrivals, collisions, truncations) of recent batches
+        self._bar = None
+        self._t_last = None
+        self.val_callback = None  # set by the job: fn(module) -> dict of validation metrics
+
+    # ------------------------------------------------------------------ data
+    def make_collector(self):
+        from torchrl.collectors import Collector, MultiSyncCollector
+
+        cfg = self.cfg
+        seed = cfg.seed + 7919 * self.restarts
+        kw = {"frames_per_batch": cfg.steps_per_batch * cfg.num_envs, "total_frames": -1}
+        if cfg.collector == "sync":
+            env = make_train_env(cfg, self.formulation, seed)
+            return Collector(env, self.policy.pipeline, auto_register_policy_transforms=False, **kw)
+        make = [functools.partial(make_train_env, cfg, self.formulation, seed + 104729 * w)
+                for w in range(cfg.workers)]
+        # Each worker collects frames_per_batch / workers; one thread per worker on 2 cores.
+        kw["frames_per_batch"] = cfg.steps_per_batch * cfg.num_envs * cfg.workers
+        return MultiSyncCollector(make, self.policy.pipeline, num_threads=1, **kw)
+
+    def train_dataloader(self):
+        from torch.utils.data import DataLoader
+
+        self._dataset = CollectorDataset(self.make_collector)
+        return DataLoader(self._dataset, batch_size=None, collate_fn=lambda x: x)
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx):
+        return batch.to(device)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.networks.parameters(), lr=self.cfg.lr)
+
+    # ------------------------------------------------------------------ training
+    def on_train_start(self):
+        from tqdm.auto import tqdm
+
+        self._bar = tqdm(total=self.cfg.frames, initial=min(self.frames_done, self.cfg.frames),
+                         unit="frame", unit_scale=True, desc="PPO", dynamic_ncols=True)
+        self._t_last = time.perf_counter()
+
+    def on_train_end(self):
+        if self._bar is not None:
+            self._bar.close()
+
+    def on_train_batch_start(self, batch, batch_idx):
+        if self.frames_done >= self.cfg.frames:
+            return -1
+        return None
+
+    def ppo_update(self, batch: TensorDictBase) -> dict:
+        """GAE + masked, per-slot-normalised advantages + ClipPPOLoss epochs; returns metrics."""
+        cfg = self.cfg
+        opt = self.optimizers()
+        with torch.no_grad():
+            self.gae(batch)
+        mask = active_mask(batch)
+        batch.set(ADVANTAGE, normalize_advantage(batch.get(ADVANTAGE), mask))
+        data = flatten_active(batch)
+        m = data.shape[0]
+        logs: dict[str, list[float]] = {}
+        if m == 0:
+            return {}
+        mb = math.ceil(m / self.n_minibatches)
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(m)
+            for i in range(self.n_minibatches):
+                idx = perm[i * mb:(i + 1) * mb]
+                if idx.numel() == 0:
+                    idx = perm[:1]
+                out = self.loss(data[idx])
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                opt.zero_grad()
+                self.manual_backward(total)
+                self.clip_gradients(opt, gradient_clip_val=cfg.max_grad_norm,
+                                    gradient_clip_algorithm="norm")
+                opt.step()
+                for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx",
+                          "clip_fraction"):
+                    if k in out:
+                        logs.setdefault(k, []).append(float(out[k].detach().mean()))
+        return {k: sum(v) / len(v) for k, v in logs.items()}
+
+    def training_step(self, batch: TensorDictBase, batch_idx: int):
+        cfg = self.cfg
+        t_collected = time.perf_counter()
+        robot_frames = int(batch.get(K.ACTIVE).numel())
+        active = int(active_mask(batch).sum())
+        stats = self.episode_stats(batch)
+        t0 = time.perf_counter()
+        losses = self.ppo_update(batch)
+        t_ppo = time.perf_counter() - t0
+        if cfg.collector == "multisync":
+            self._dataset.collector.update_policy_weights_()
+        now = time.perf_counter()
+        dt = now - self._t_last
+        self._t_last = now
+        self.wall_s += dt
+        self.frames_done += robot_frames
+        self.batches_done += 1
+        self._recent.append((stats["arrivals"], stats["collisions"], stats["truncations"]))
+        a, c, tr = (sum(x[i] for x in self._recent) for i in range(3))
+        ended = max(a + c + tr, 1)
+        lam = batch.get(K.MPC_PARAMS)[active_mask(batch)]
+        metrics = {f"train/{k}": v for k, v in losses.items()}
+        metrics.update({
+            "train/frames": float(self.frames_done), "train/fps": robot_frames / max(dt, 1e-9),
+            "train/active_fraction": active / max(robot_frames, 1),
+            "train/success_rate": a / ended, "train/collision_rate": c / ended,
+            "train/timeout_rate": tr / ended,
+            "train/reward_per_frame": float(batch.get(("next",) + K.REWARD)[active_mask(batch)].mean())
+            if active else 0.0,
+            "time/collect_s": t_collected - (now - dt) if dt else 0.0, "time/ppo_s": t_ppo,
+            "time/wall_s": self.wall_s,
+        })
+        if stats["returns"]:
+            metrics["train/episode_return"] = sum(stats["returns"]) / len(stats["returns"])
+        if lam.numel():
+            for i, name in enumerate(("w_p", "w_u", "d_safe")):
+                metrics[f"lambda/{name}"] = float(lam[:, i].mean())
+        if self.logger is not None:
+            self.logger.log_metrics(metrics, step=self.batches_done)
+        if self._bar is not None:
+            self._bar.update(min(robot_frames, max(cfg.frames - self._bar.n, 0)))
+            self._bar.set_postfix(fps=f"{metrics['train/fps']:.0f}",
+                                  success=f"{100 * a / ended:.0f}%",
+                                  coll=f"{100 * c / ended:.0f}%")
+        if cfg.val_every and self.val_callback and self.batches_done % cfg.val_every == 0:
+            self.val_callback(self)
+            self._t_last = time.perf_counter()  # validation time is not training throughput
+
+    @staticmethod
+    def episode_stats(batch: TensorDictBase) -> dict:
+        """Completed robot-episodes in a batch: arrivals, collisions, truncations (per-robot
+        timeout or the world's cut-off) and their returns."""
+        nxt = batch.get("next")
+        was_active = active_mask(batch)
+        arrived = nxt.get(K.ARRIVED)[..., 0] & was_active
+        collided = nxt.get(K.COLLIDED)[..., 0] & was_active
+        trunc = nxt.get(K.TRUNCATED)[..., 0] & was_active & ~arrived & ~collided
+        done = arrived | collided | trunc
+        returns = nxt.get(EPISODE_RETURN)[..., 0][done].tolist() if EPISODE_RETURN in nxt.keys(True) else []
+        return {"arrivals": int(arrived.sum()), "collisions": int(collided.sum()),
+                "truncations": int(trunc.sum()), "returns": returns}
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint):
+        checkpoint["srl_mpc"] = {
+            "frames_done": self.frames_done, "batches_done": self.batches_done,
+            "wall_s": self.wall_s, "restarts": self.restarts,
+            "best_val_success": self.best_val_success, "mlflow_run_id": self.mlflow_run_id,
+        }
+
+    def on_load_checkpoint(self, checkpoint):
+        st = checkpoint.get("srl_mpc", {})
+        self.frames_done = int(st.get("frames_done", 0))
+        self.batches_done = int(st.get("batches_done", 0))
+        self.wall_s = float(st.get("wall_s", 0.0))
+        self.restarts = int(st.get("restarts", 0)) + 1
+        self.best_val_success = float(st.get("best_val_success", -1.0))
+        self.mlflow_run_id = st.get("mlflow_run_id")

@@ -1,0 +1,203 @@
+"""SRL-MPC policy networks, PPO data path (GAE, masking, advantage normalisation), checkpoints."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from srl_mpc_tensordict import keys as K
+from srl_mpc_tensordict.config import ParamSpace
+from srl_mpc_tensordict.envs import make_env
+from srl_mpc_tensordict.policy import (
+    LOG_PROB,
+    PolicyNetworks,
+    load_srl_mpc,
+    make_srl_mpc_policy,
+    read_policy_checkpoint,
+    save_policy_checkpoint,
+)
+from srl_mpc_tensordict.policy.networks import GSFEncoder
+from srl_mpc_tensordict.training.config import TrainConfig, build_parser, config_from_args
+from srl_mpc_tensordict.training.ppo import (
+    ADVANTAGE,
+    PPOModule,
+    flatten_active,
+    normalize_advantage,
+)
+
+
+@pytest.fixture(scope="module")
+def batch_and_module():
+    torch.manual_seed(0)
+    cfg = TrainConfig(n_robots=6, num_envs=2, frames_per_batch=240, minibatch=120, val_every=0)
+    module = PPOModule(cfg)
+    col = module.make_collector()
+    batch = next(iter(col))
+    col.shutdown()
+    return batch, module
+
+
+def test_encoder_shapes_and_errors():
+    enc = GSFEncoder()
+    out = enc(torch.randn(2, 7, 3, 5, 5), torch.randn(2, 7, 4))
+    assert out.shape == (2, 7, 36)
+    with pytest.raises(ValueError, match="gsf"):
+        enc(torch.randn(7, 2, 5, 5), torch.randn(7, 4))
+
+
+def test_pipeline_applies_clipped_increments():
+    env = make_env("random_polygon", n_robots=5, num_envs=2, seed=1)
+    pol = make_srl_mpc_policy()
+    td = env.reset()
+    lam0 = td.get(K.MPC_PARAMS).clone()
+    td = pol.pipeline(td)
+    space = ParamSpace()
+    d = td.get(K.DELTA_PARAMS)
+    assert d.shape == (2, 5, 3)
+    assert (d >= torch.tensor(space.delta_low) - 1e-6).all()
+    assert (d <= torch.tensor(space.delta_high) + 1e-6).all()
+    expected = (lam0 + d).clamp(torch.tensor(space.low), torch.tensor(space.high))
+    torch.testing.assert_close(td.get(K.MPC_PARAMS), expected)
+    assert td.get(K.ACTION).shape == (2, 5, 2) and torch.isfinite(td.get(K.ACTION)).all()
+    assert td.get(LOG_PROB).shape == (2, 5)
+
+
+def _gae_oracle(r, v, v_next, term, done, gamma, lmbda):
+    """Textbook GAE recursion over time (dim 1) for (E, T, N, 1) tensors."""
+    adv = torch.zeros_like(r)
+    last = torch.zeros_like(r[:, 0])
+    for t in reversed(range(r.shape[1])):
+        delta = r[:, t] + gamma * v_next[:, t] * (~term[:, t]) - v[:, t]
+        last = delta + gamma * lmbda * (~done[:, t]) * last
+        adv[:, t] = last
+    return adv
+
+
+def test_gae_on_multi_agent_keys_matches_textbook(batch_and_module):
+    batch, module = batch_and_module
+    b = batch.clone()
+    with torch.no_grad():
+        module.gae(b)
+        v = module.policy.critic(b.clone()).get(("agents", "state_value"))
+        v_next = module.policy.critic(b.get("next").clone()).get(("agents", "state_value"))
+    nxt = b.get("next")
+    oracle = _gae_oracle(nxt.get(K.REWARD), v, v_next, nxt.get(K.TERMINATED), nxt.get(K.DONE),
+                         module.cfg.gamma, module.cfg.gae_lambda)
+    torch.testing.assert_close(b.get(ADVANTAGE), oracle, rtol=1e-4, atol=1e-4)
+
+
+def test_advantage_normalised_per_robot_slot_on_active_frames():
+    torch.manual_seed(1)
+    adv = torch.randn(3, 7, 4, 1) * torch.tensor([1.0, 5.0, 0.1, 2.0])[:, None] + 3.0
+    mask = torch.rand(3, 7, 4) > 0.3
+    out = normalize_advantage(adv, mask)
+    for n in range(4):
+        a = out[..., n, 0][mask[..., n]]
+        assert abs(float(a.mean())) < 1e-5
+        assert abs(float(a.std()) - 1.0) < 1e-4
+
+
+def test_inactive_frames_do_not_change_the_loss(batch_and_module):
+    batch, module = batch_and_module
+    b = batch.clone()
+    with torch.no_grad():
+        module.gae(b)
+    active = b.get(K.ACTIVE).clone()
+    active[:, ::2, 0] = False  # park every other frame of the first robot slot
+    b.set(K.ACTIVE, active)
+    torch.manual_seed(3)
+    loss_a = module.loss(flatten_active(b))
+    garbage = b.clone()
+    inactive = ~active[..., 0]
+    for key in (K.OBS_GSF, K.OBS_SELF, K.DELTA_PARAMS, LOG_PROB, ADVANTAGE):
+        t = garbage.get(key).clone()
+        t[inactive] = torch.randn_like(t[inactive]) * 100
+        garbage.set(key, t)
+    loss_b = module.loss(flatten_active(garbage))
+    for k in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(loss_a[k], loss_b[k])
+    n_active = int(active.sum())
+    assert flatten_active(b).shape[0] == n_active < active.numel()
+
+
+def test_ppo_update_changes_weights_and_reports_losses(batch_and_module):
+    batch, module = batch_and_module
+    before = [p.detach().clone() for p in module.networks.parameters()]
+
+    class _Opt:  # stand-in for the Lightning-wrapped optimizer outside a Trainer
+        def __init__(self, params):
+            self.opt = torch.optim.Adam(params, lr=1e-3)
+
+        def zero_grad(self):
+            self.opt.zero_grad()
+
+        def step(self):
+            self.opt.step()
+
+    opt = _Opt(module.networks.parameters())
+    module.optimizers = lambda: opt
+    module.manual_backward = lambda loss: loss.backward()
+    module.clip_gradients = lambda o, gradient_clip_val, gradient_clip_algorithm: \
+        torch.nn.utils.clip_grad_norm_(module.networks.parameters(), gradient_clip_val)
+    logs = module.ppo_update(batch.clone())
+    assert {"loss_objective", "loss_critic", "loss_entropy"} <= set(logs)
+    assert all(math.isfinite(v) for v in logs.values())
+    changed = any(not torch.equal(a, p) for a, p in zip(before, module.networks.parameters()))
+    assert changed
+
+
+def test_checkpoint_roundtrip_and_errors(tmp_path):
+    pol = make_srl_mpc_policy()
+    from srl_mpc_tensordict.config import Formulation, RobotLimits
+
+    path = save_policy_checkpoint(tmp_path / "p.pt", pol.networks, Formulation(), RobotLimits(),
+                                  ParamSpace(), summary={"frames": 1})
+    ctrl = load_srl_mpc(path)
+    env = make_env("random_polygon", n_robots=4, num_envs=1, seed=2)
+    td = env.reset()
+    a = ctrl(td.clone()).get(K.DELTA_PARAMS)
+    net = PolicyNetworks()
+    net.load_state_dict(read_policy_checkpoint(path)["state_dict"])
+    b = load_srl_mpc(path)(td.clone()).get(K.DELTA_PARAMS)
+    torch.testing.assert_close(a, b)  # deterministic actor: same input, same Δλ
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_srl_mpc(tmp_path / "missing.pt")
+    torch.save({"hello": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="format"):
+        load_srl_mpc(tmp_path / "foreign.pt")
+    ck = read_policy_checkpoint(path)
+    ck["state_dict"].pop(next(iter(ck["state_dict"])))
+    torch.save(ck, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match="does not match"):
+        load_srl_mpc(tmp_path / "broken.pt")
+
+
+def test_train_config_cli_and_validation(tmp_path):
+    p = build_parser()
+    helptext = p.format_help()
+    for flag in ("--frames", "--frames-per-batch", "--minibatch", "--tracking-uri", "--collector",
+                 "--val-seed", "--entropy-coeff"):
+        assert flag in helptext
+    args = p.parse_args(["--frames", "5000", "--num-envs", "3"])
+    (tmp_path / "c.yaml").write_text("frames: 100\nn_robots: 7\n")
+    cfg = config_from_args(args, str(tmp_path / "c.yaml"))
+    assert (cfg.frames, cfg.num_envs, cfg.n_robots) == (5000, 3, 7)
+    assert cfg.robot_frames_per_batch >= cfg.frames_per_batch
+    (tmp_path / "bad.yaml").write_text("framez: 1\n")
+    with pytest.raises(ValueError, match="framez"):
+        config_from_args(p.parse_args([]), str(tmp_path / "bad.yaml"))
+    with pytest.raises(ValueError, match="val_seed=100"):
+        TrainConfig(val_seed=100)
+    with pytest.raises(ValueError, match="collector"):
+        TrainConfig(collector="async")
+
+
+def test_flatten_keeps_agents_layout(batch_and_module):
+    batch, module = batch_and_module
+    batch = batch.clone()
+    with torch.no_grad():
+        module.gae(batch)
+    flat = flatten_active(batch)
+    assert isinstance(flat, TensorDict) and flat.ndim == 1
+    assert flat.get(K.OBS_GSF).shape[1:] == (3, 5, 5)
