@@ -55,7 +55,15 @@ class Formulation:
             (0 = no taper, the literal reading).
         avoid_turn_rad: θ_ref is turned this much to the right while a moving neighbour is within
             ``avoid_turn_range_m`` ahead (0 = off, the literal reading).
-        nominal: ``"last_control"`` (current state propagated with the last applied control).
+        avoid_turn_static: the turn also applies to parked robots and obstacle parts ahead
+            ("ahead": the GSF direction μ̄ points against the heading).
+        ref_align_speed: scale v_ref by max(cos α, 0), α = θ_ref − θ (do not drive at full speed
+            while facing away from the reference; False = literal).
+        ref_turn_cap: cap v_ref at ω_max·d/(2|sin α|), the speed at which the circle tangent to the
+            current heading through the goal (distance d) is still turnable (False = literal).
+        nominal: ``"last_control"`` (current state propagated with the last applied control; the
+            literal reading) or ``"previous_plan"`` (each robot's last MPC plan shifted by one step,
+            repeating its last control; last control where no plan exists yet).
         signed_overlap: for overlapping predicted sets report d̄ = Φ(μ̄) < 0 (signed penetration
             along the centre direction) instead of 0.
 
@@ -76,6 +84,9 @@ class Formulation:
     ref_taper_m: float = 1.0
     avoid_turn_rad: float = 0.0
     avoid_turn_range_m: float = 1.0
+    avoid_turn_static: bool = False
+    ref_align_speed: bool = False
+    ref_turn_cap: bool = False
     nominal: str = "last_control"
     signed_overlap: bool = False
     n_cbf: int = 3
@@ -90,7 +101,7 @@ class Formulation:
 
     def __post_init__(self):
         _choice("reference", self.reference, ("path", "goal"))
-        _choice("nominal", self.nominal, ("last_control",))
+        _choice("nominal", self.nominal, ("last_control", "previous_plan"))
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
         if self.horizon < 3:
             raise ValueError(f"Formulation: horizon={self.horizon} must be >= 3 (HOCBF needs k+2)")
@@ -110,22 +121,36 @@ class Formulation:
                 raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
 
     @classmethod
-    def literal(cls, **overrides) -> "Formulation":
+    def literal(cls, **overrides) -> Formulation:
         """The literal reading of SPEC §4 / the paper (ρ_obs 100, path reference, ω charged by w_u)."""
-        base = dict(
-            reference="path",
-            ref_taper_m=0.0,
-            avoid_turn_rad=0.0,
-            rho_obs=100.0,
-            omega_weight_scale=1.0,
-            increment_limits=True,
-            lin_speed_floor_mps=0.0,
-        )
+        # Every field is pinned here, so that changing a default never changes the literal reading.
+        base = {
+            "horizon": 5,
+            "n_neighbors": 5,
+            "n_cbf": 3,
+            "hocbf_horizon": 3,
+            "gamma": 0.9,
+            "w_theta": 0.01,
+            "penalty": "hocbf",
+            "avoid_turn_range_m": 1.0,
+            "reference": "path",
+            "ref_taper_m": 0.0,
+            "avoid_turn_rad": 0.0,
+            "avoid_turn_static": False,
+            "ref_align_speed": False,
+            "ref_turn_cap": False,
+            "nominal": "last_control",
+            "signed_overlap": False,
+            "rho_obs": 100.0,
+            "omega_weight_scale": 1.0,
+            "increment_limits": True,
+            "lin_speed_floor_mps": 0.0,
+        }
         base.update(overrides)
         return cls(**base)
 
     @classmethod
-    def preset(cls, name: str | None, **overrides) -> "Formulation":
+    def preset(cls, name: str | None, **overrides) -> Formulation:
         """``"default"`` / None (our measured defaults) or ``"literal"``; overrides replace fields."""
         if name in (None, "default"):
             return cls(**overrides)
@@ -133,7 +158,7 @@ class Formulation:
             return cls.literal(**overrides)
         raise ValueError(f"formulation={name!r} is unknown; allowed: 'default', 'literal'")
 
-    def replace(self, **changes) -> "Formulation":
+    def replace(self, **changes) -> Formulation:
         return dataclasses.replace(self, **changes)
 
 
@@ -166,4 +191,4 @@ def _choice(name: str, value, allowed):
         raise ValueError(f"Formulation: {name}={value!r} is not allowed; allowed: {allowed}")
 
 
-__all__ = ["RobotLimits", "Formulation", "ParamSpace", "RewardConfig", "field"]
+__all__ = ["Formulation", "ParamSpace", "RewardConfig", "RobotLimits", "field"]

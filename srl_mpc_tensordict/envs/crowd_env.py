@@ -119,6 +119,9 @@ class PolygonCrowdEnv(EnvBase):
         self._collided = torch.zeros(b, n, dtype=torch.bool)
         self._params = torch.zeros(b, n, 3, dtype=f64)
         self._robot_steps = torch.zeros(b, n, dtype=torch.long)
+        # Last MPC plan per robot (Formulation.nominal == "previous_plan").
+        self._plan_u = torch.zeros(b, n, self.formulation.horizon, 2, dtype=f64)
+        self._plan_valid = torch.zeros(b, n, dtype=torch.bool)
         self._world_steps = torch.zeros(b, dtype=torch.long)
         self._episode = torch.zeros(b, dtype=torch.long)
         self._obstacles = torch.zeros(b, self.n_obstacles, self.obstacle_vertices, 2, dtype=f64)
@@ -147,8 +150,8 @@ class PolygonCrowdEnv(EnvBase):
         lim, ps = self.limits, self.param_space
         bn = (b, n)
         C = functools.partial(Composite, device=self.device)  # a device-less Composite cannot hold a key named "self"
-        u = lambda *s, dtype=torch.float32: Unbounded(shape=(*bn, *s), dtype=dtype)  # noqa: E731
-        flag = lambda: Categorical(2, shape=(*bn, 1), dtype=torch.bool)  # noqa: E731
+        u = lambda *s, dtype=torch.float32: Unbounded(shape=(*bn, *s), dtype=dtype)
+        flag = lambda: Categorical(2, shape=(*bn, 1), dtype=torch.bool)
         agents = C(
             state=u(3), velocity=u(2), goal=u(2), start=u(2), footprint=u(v, 2),
             arrived=flag(), collided=flag(), active=flag(), nearest_distance=u(1),
@@ -182,7 +185,7 @@ class PolygonCrowdEnv(EnvBase):
             agents=C(action=Bounded(low, high, shape=(*bn, 2)), shape=bn), shape=(b,)
         )
         self.reward_spec = C(agents=C(reward=u(1), shape=bn), shape=(b,))
-        wflag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool)  # noqa: E731
+        wflag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool)
         robot_done = C(done=flag(), terminated=flag(), truncated=flag(), shape=bn)
         if self.mode == "training":
             # Robot-level done only: TorchRL lets root done keys override nested ones when it
@@ -215,6 +218,7 @@ class PolygonCrowdEnv(EnvBase):
         if self.n_obstacles:
             self._obstacles[bi] = torch.as_tensor(pad_polygons(layout.obstacles, self.obstacle_vertices))
         self._vel[bi] = 0.0
+        self._plan_valid[bi] = False
         self._arrived[bi] = False
         self._collided[bi] = False
         self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
@@ -259,6 +263,7 @@ class PolygonCrowdEnv(EnvBase):
             self._foot[bi, i] = torch.as_tensor(pad_polygons([foot], self.max_vertices)[0])
             world_v[i] = to_world(self._foot[bi, i], self._state[bi, i]).numpy()
             self._vel[bi, i] = 0.0
+            self._plan_valid[bi, i] = False
             self._collided[bi, i] = False
             self._arrived[bi, i] = False
             self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
@@ -334,6 +339,18 @@ class PolygonCrowdEnv(EnvBase):
             lo = torch.tensor(self.param_space.low, dtype=torch.float64)
             hi = torch.tensor(self.param_space.high, dtype=torch.float64)
             self._params = torch.where(torch.isfinite(p), p, self._params).clamp(lo, hi)
+        if self.formulation.nominal == "previous_plan":
+            plan = tensordict.get(K.PLAN_CONTROLS, None)
+            if plan is None:
+                self._plan_valid[:] = False
+            else:
+                plan = plan.to(torch.float64).reshape(b, n, -1, 2)
+                ok = torch.isfinite(plan).all(-1).all(-1)
+                status = tensordict.get(K.MPC_STATUS, None)
+                if status is not None:
+                    ok &= status.reshape(b, n) == 0
+                self._plan_u = torch.where(ok[..., None, None], torch.nan_to_num(plan), self._plan_u)
+                self._plan_valid = ok
         u = torch.nan_to_num(action)
         v = u[..., 0].clamp(lim.v_min_mps, lim.v_max_mps)
         w = u[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)
@@ -405,7 +422,7 @@ class PolygonCrowdEnv(EnvBase):
             return world_v
         v, w = world_v.shape[-2], self.obstacle_vertices
         width = max(v, w)
-        pad = lambda x: torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)  # noqa: E731
+        pad = lambda x: torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)
         return torch.cat([pad(world_v), pad(self._obstacles)], 1)
 
     def _nearest(self, world_v: torch.Tensor):
@@ -423,12 +440,17 @@ class PolygonCrowdEnv(EnvBase):
         t, dt = self.formulation.horizon, self.limits.dt_s
         active = ~(self._arrived | self._collided)
         u = torch.where(active[..., None], self._vel, torch.zeros_like(self._vel))
+        u = u[:, :, None].expand(-1, -1, t, -1).clone()
+        if self.formulation.nominal == "previous_plan":
+            shifted = torch.cat([self._plan_u[:, :, 1:], self._plan_u[:, :, -1:]], 2)
+            use = (self._plan_valid & active)[..., None, None]
+            u = torch.where(use, shifted, u)
         s = [self._state]
-        for _ in range(t):
+        for k in range(t):
             x = s[-1]
-            s.append(x + torch.stack([dt * u[..., 0] * torch.cos(x[..., 2]),
-                                      dt * u[..., 0] * torch.sin(x[..., 2]), dt * u[..., 1]], -1))
-        return torch.stack(s, 2), u[:, :, None].expand(-1, -1, t, -1).clone()
+            s.append(x + torch.stack([dt * u[..., k, 0] * torch.cos(x[..., 2]),
+                                      dt * u[..., k, 0] * torch.sin(x[..., 2]), dt * u[..., k, 1]], -1))
+        return torch.stack(s, 2), u
 
     def reference(self, gsf=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Path-tracking reference for k = 1..T (states) and k = 0..T−1 (controls), SPEC §4.
@@ -462,11 +484,19 @@ class PolygonCrowdEnv(EnvBase):
         v_ref = torch.full_like(length, lim.v_ref_mps)
         if f.ref_taper_m > 0:
             v_ref = v_ref * (remaining / f.ref_taper_m).clamp(max=1.0)
+        heading = torch.atan2(direction[..., 1], direction[..., 0])
+        heading = torch.where(length > 1e-9, heading, th)
+        alpha = wrap_angle(heading - th)
+        if f.ref_align_speed:
+            v_ref = v_ref * torch.cos(alpha).clamp(min=0.0)
+        if f.ref_turn_cap:
+            # Radius of the circle tangent to the heading through the goal: d / (2 |sin α|).
+            d_goal = (self._goal - pos).norm(dim=-1)
+            cap = lim.w_max_radps * d_goal / (2.0 * torch.sin(alpha).abs()).clamp_min(1e-9)
+            v_ref = torch.minimum(v_ref, cap)
         ks = torch.arange(0, t + 1, dtype=torch.float64)
         s = torch.minimum(s0[..., None] + ks * v_ref[..., None] * dt, length[..., None])  # (B,N,T+1)
         pts = origin[..., None, :] + s[..., None] * direction[..., None, :]
-        heading = torch.atan2(direction[..., 1], direction[..., 0])
-        heading = torch.where(length > 1e-9, heading, th)
         if f.avoid_turn_rad > 0 and gsf is not None:
             heading = heading - f.avoid_turn_rad * self._moving_neighbor_ahead(gsf)
         theta_ref = th + wrap_angle(heading - th)
@@ -476,17 +506,24 @@ class PolygonCrowdEnv(EnvBase):
         return states, controls
 
     def _moving_neighbor_ahead(self, gsf) -> torch.Tensor:
-        """``(B, N)`` 1.0 where a moving robot neighbour is within range and in front."""
+        """``(B, N)`` 1.0 where a moving robot neighbour (any neighbour, parked robots and obstacle
+        parts included, with ``avoid_turn_static``) is within range and in front."""
         b, n = self.batch_size[0], self.n_robots
+        f = self.formulation
         is_robot = (gsf.neighbor >= 0) & (gsf.neighbor < n)
         idx = gsf.neighbor.clamp(0, n - 1)  # (B, N, K)
         active = ~(self._arrived | self._collided)
         moving = torch.gather(active[:, None, :].expand(b, n, n), 2, idx)
         pos = self._state[..., :2]
-        nbr_pos = torch.gather(pos[:, None].expand(b, n, n, 2), 2, idx[..., None].expand(-1, -1, -1, 2))
         head = torch.stack([torch.cos(self._state[..., 2]), torch.sin(self._state[..., 2])], -1)
+        close = gsf.distance[..., 0] < f.avoid_turn_range_m
+        if f.avoid_turn_static:
+            # μ̄ points neighbour → ego, so a neighbour ahead has μ̄·heading < 0 (works for
+            # obstacle parts, which have no centre state).
+            ahead = (gsf.direction[..., 0, :] * head[:, :, None]).sum(-1) < 0
+            return ((gsf.neighbor >= 0) & close & ahead).any(-1).double()
+        nbr_pos = torch.gather(pos[:, None].expand(b, n, n, 2), 2, idx[..., None].expand(-1, -1, -1, 2))
         ahead = ((nbr_pos - pos[:, :, None]) * head[:, :, None]).sum(-1) > 0
-        close = gsf.distance[..., 0] < self.formulation.avoid_turn_range_m
         return (is_robot & moving & close & ahead).any(-1).double()
 
     def _observe(self, world_v=None, nearest=None) -> TensorDictBase:
@@ -507,7 +544,7 @@ class PolygonCrowdEnv(EnvBase):
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                               obstacle_geoms=self._obstacle_geoms)
         ref_s, ref_u = self.reference(gsf)
-        f32 = lambda x: x.to(torch.float32)  # noqa: E731
+        f32 = lambda x: x.to(torch.float32)
         obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
         obs_self = torch.cat([self._vel[..., :1], self._params], -1)
         agents = {
