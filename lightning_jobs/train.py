@@ -56,6 +56,8 @@ def resolve_resume(resume: str | None, out_dir: Path) -> Path | None:
 
 def main(argv=None):
     args, cfg = parse_args(argv)
+    out = Path(cfg.out_dir)
+    ckpt_path = resolve_resume(args.resume, out)  # fail fast, before the heavy imports
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))
     import warnings
 
@@ -81,8 +83,6 @@ def main(argv=None):
     )
     from srl_mpc_tensordict.training.ppo import PPOModule
 
-    out = Path(cfg.out_dir)
-    ckpt_path = resolve_resume(args.resume, out)
     (out / "artifacts").mkdir(parents=True, exist_ok=True)
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
     module = PPOModule(cfg)
@@ -187,4 +187,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as err:  # configuration errors: one clear line
+        sys.exit(f"train.py: error: {err}")

@@ -1,0 +1,79 @@
+"""The training job end to end: a tiny run, SIGKILL, ``--resume`` into the same MLflow run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--frames", "2400", "--frames-per-batch", "200", "--minibatch", "100", "--num-envs", "2",
+        "--n-robots", "4", "--val-every", "0", "--ckpt-every", "2", "--threads", "1"]
+
+
+def _train(tmp_path, *extra, **popen):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cmd = [sys.executable, str(ROOT / "lightning_jobs" / "train.py"), *TINY, "--out-dir",
+           str(tmp_path / "out"), "--tracking-uri", uri, "--experiment", "resume-test", *extra]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **popen), uri
+
+
+def test_sigkill_then_resume_continues_the_same_mlflow_run(tmp_path):
+    proc, uri = _train(tmp_path)
+    ckpts = tmp_path / "out" / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if list(ckpts.glob("batch*.ckpt")):
+            break
+        time.sleep(0.5)
+    assert proc.poll() is None, f"training ended before it could be killed:\n{proc.stdout.read()}"
+    assert list(ckpts.glob("batch*.ckpt")), "no checkpoint written within 240 s"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    state = torch.load(ckpts / "last.ckpt", map_location="cpu", weights_only=False)["srl_mpc"]
+    killed_at = state["frames_done"]
+    assert 0 < killed_at < 2400
+
+    proc, _ = _train(tmp_path, "--resume")
+    out, _ = proc.communicate(timeout=400)
+    assert proc.returncode == 0, out
+    assert "resuming from" in out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["frames"] >= 2400
+    assert summary["mlflow_run_id"] == state["mlflow_run_id"]
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("resume-test")
+    runs = client.search_runs([exp.experiment_id])
+    assert len(runs) == 1, "resume must not open a second MLflow run"
+    history = client.get_metric_history(runs[0].info.run_id, "train/frames")
+    frames = sorted(m.value for m in history)
+    assert frames[0] <= killed_at < frames[-1]  # logged before the kill and after the resume
+    assert (tmp_path / "out" / "policy.pt").is_file()
+    arts = {a.path for a in client.list_artifacts(runs[0].info.run_id, "policy")}
+    assert "policy/policy.pt" in arts
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    proc, _ = _train(tmp_path, "--resume")
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode != 0
+    assert "does not exist" in out and "last.ckpt" in out
+
+
+@pytest.mark.parametrize("flag", ["--frames=0", "--collector=async"])
+def test_bad_config_is_rejected(tmp_path, flag):
+    proc = subprocess.run([sys.executable, str(ROOT / "lightning_jobs" / "train.py"), flag],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert flag.split("=")[0][2:] in proc.stderr
