@@ -201,3 +201,21 @@ def test_flatten_keeps_agents_layout(batch_and_module):
     flat = flatten_active(batch)
     assert isinstance(flat, TensorDict) and flat.ndim == 1
     assert flat.get(K.OBS_GSF).shape[1:] == (3, 5, 5)
+
+
+def test_shipped_policy_loads_by_default_and_drives():
+    from srl_mpc_tensordict.modules.registry import make_controller
+    from srl_mpc_tensordict.policy import DEFAULT_CHECKPOINT
+
+    assert DEFAULT_CHECKPOINT.is_file(), "the shipped policy file is missing"
+    ctrl = make_controller("srl_mpc")
+    summary = ctrl.checkpoint["summary"]
+    assert summary["frames"] > 0 and "validation" in summary
+    env = make_env("random_polygon", n_robots=6, num_envs=2, seed=5, formulation=ctrl.formulation)
+    td = ctrl(env.reset())
+    space = ParamSpace()
+    lam = td.get(K.MPC_PARAMS)
+    assert ((lam >= torch.tensor(space.low) - 1e-6) & (lam <= torch.tensor(space.high) + 1e-6)).all()
+    assert torch.isfinite(td.get(K.ACTION)).all() and (td.get(K.MPC_STATUS) == 0).all()
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        make_controller("srl_mpc", checkpoint="no/such/policy.pt")
