@@ -30,10 +30,30 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-# Run as a script, this file's folder comes first on sys.path and the file would shadow the
-# standard library's ``profile`` module, which torch imports (through cProfile).
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    del sys.path[0]
+_HERE = Path(__file__).resolve().parent
+
+
+def _without_here(paths: list[str]) -> list[str]:
+    return [p for p in paths if Path(p or ".").resolve() != _HERE]
+
+
+if __name__ == "profile":
+    # Another script with this folder on sys.path imported us as the standard library's
+    # ``profile`` (torch does, through cProfile): hand it the real module instead.
+    import importlib
+
+    _saved = sys.path[:]
+    sys.path[:] = _without_here(sys.path)
+    del sys.modules["profile"]
+    try:
+        _stdlib = importlib.import_module("profile")
+    finally:
+        sys.path[:] = _saved
+    # The import statement returns what sys.modules holds once this file has run.
+    sys.modules["profile"] = _stdlib
+else:
+    # Run as a script, this folder comes first on sys.path and would shadow ``profile`` likewise.
+    sys.path[:] = _without_here(sys.path)
 
 import argparse
 import contextlib
