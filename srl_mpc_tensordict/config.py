@@ -57,8 +57,9 @@ class Formulation:
             ``avoid_turn_range_m`` ahead (0 = off, the literal reading).
         avoid_turn_static: the turn also applies to parked robots and obstacle parts ahead
             ("ahead": the GSF direction μ̄ points against the heading).
-        ref_align_speed: scale v_ref by max(cos α, 0), α = θ_ref − θ (do not drive at full speed
-            while facing away from the reference; False = literal).
+        ref_align_speed: scale v_ref by clip(cos α / cos α_free, 0, 1), α = θ_ref − θ, α_free =
+            ``ref_align_free_rad`` (full v_ref while |α| <= α_free, 0 once the robot faces 90° or
+            more away from the reference; False = literal).
         ref_turn_cap: cap v_ref at ω_max·d/(2|sin α|), the speed at which the circle tangent to the
             current heading through the goal (distance d) is still turnable (False = literal).
         nominal: ``"last_control"`` (current state propagated with the last applied control; the
@@ -82,10 +83,11 @@ class Formulation:
     n_neighbors: int = 5
     reference: str = "goal"
     ref_taper_m: float = 1.0
-    avoid_turn_rad: float = 0.0
+    avoid_turn_rad: float = 0.3
     avoid_turn_range_m: float = 1.0
-    avoid_turn_static: bool = False
+    avoid_turn_static: bool = True
     ref_align_speed: bool = False
+    ref_align_free_rad: float = 0.0
     ref_turn_cap: bool = False
     nominal: str = "last_control"
     signed_overlap: bool = False
@@ -114,6 +116,9 @@ class Formulation:
             raise ValueError(
                 f"Formulation: n_cbf={self.n_cbf} must be in [1, n_neighbors={self.n_neighbors}]"
             )
+        if not 0 <= self.ref_align_free_rad < 1.5:
+            raise ValueError(f"Formulation: ref_align_free_rad={self.ref_align_free_rad} must be "
+                             "in [0, 1.5) rad")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps"):
@@ -138,6 +143,7 @@ class Formulation:
             "avoid_turn_rad": 0.0,
             "avoid_turn_static": False,
             "ref_align_speed": False,
+            "ref_align_free_rad": 0.0,
             "ref_turn_cap": False,
             "nominal": "last_control",
             "signed_overlap": False,

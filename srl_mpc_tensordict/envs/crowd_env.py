@@ -488,7 +488,8 @@ class PolygonCrowdEnv(EnvBase):
         heading = torch.where(length > 1e-9, heading, th)
         alpha = wrap_angle(heading - th)
         if f.ref_align_speed:
-            v_ref = v_ref * torch.cos(alpha).clamp(min=0.0)
+            scale = torch.cos(alpha) / math.cos(f.ref_align_free_rad)
+            v_ref = v_ref * scale.clamp(0.0, 1.0)
         if f.ref_turn_cap:
             # Radius of the circle tangent to the heading through the goal: d / (2 |sin α|).
             d_goal = (self._goal - pos).norm(dim=-1)
