@@ -1,0 +1,115 @@
+#!/usr/bin/env python
+"""Training throughput (robot-frames/s) and where the time goes: MPC solve, policy network, env
+(GSFs, nominal, reference, dynamics), PPO update; in-process ``Collector`` vs a 2-process
+``MultiSyncCollector``.
+
+    python benchmarks/train_throughput.py --batches 30 --num-envs 8
+
+Prints a table of medians over batches (the first ``--warmup`` batches are dropped). Measure on an
+otherwise idle machine; figures under load are not comparable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path as _Path
+
+sys.path[:] = [p for p in sys.path if _Path(p or ".").resolve() != _Path(__file__).resolve().parent]
+
+
+class _Timed:
+    """Wraps a tensordict module and accumulates its wall time (in the collecting process)."""
+
+    def __init__(self, module, bucket: dict, name: str):
+        self.module, self.bucket, self.name = module, bucket, name
+
+    def __call__(self, td):
+        t0 = time.perf_counter()
+        out = self.module(td)
+        self.bucket[self.name] = self.bucket.get(self.name, 0.0) + time.perf_counter() - t0
+        return out
+
+
+def run(mode: str, args) -> dict:
+    import torch
+    from tensordict.nn import TensorDictSequential
+
+    from srl_mpc_tensordict.training.config import TrainConfig
+    from srl_mpc_tensordict.training.ppo import PPOModule
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1)
+    module = PPOModule(cfg)
+    bucket: dict[str, float] = {}
+    if mode == "sync":
+        actor, update, mpc = module.policy.pipeline.module
+        timed = TensorDictSequential(actor, update, mpc)
+        timed.module[0].forward = _Timed(actor.forward, bucket, "policy net")
+        timed.module[2].forward = _Timed(mpc.forward, bucket, "MPC solve")
+    opt = torch.optim.Adam(module.networks.parameters(), lr=cfg.lr)
+
+    class _Opt:
+        zero_grad, step = opt.zero_grad, opt.step
+
+    module.optimizers = lambda: _Opt
+    module.manual_backward = lambda loss: loss.backward()
+    module.clip_gradients = lambda o, gradient_clip_val, gradient_clip_algorithm: \
+        torch.nn.utils.clip_grad_norm_(module.networks.parameters(), gradient_clip_val)
+    col = module.make_collector()
+    rows = []
+    t_last = time.perf_counter()
+    for i, batch in enumerate(col):
+        t_col = time.perf_counter() - t_last
+        snap = dict(bucket)
+        t0 = time.perf_counter()
+        module.ppo_update(batch)
+        if mode == "multisync":
+            col.update_policy_weights_()
+        t_ppo = time.perf_counter() - t0
+        frames = batch.get(("agents", "active")).numel()
+        rows.append({"frames": frames, "collect": t_col, "ppo": t_ppo, **snap})
+        bucket.clear()
+        t_last = time.perf_counter()
+        if i + 1 >= args.batches + args.warmup:
+            break
+    col.shutdown()
+    rows = rows[args.warmup:]
+    med = lambda k: statistics.median(r.get(k, float("nan")) for r in rows)  # noqa: E731
+    total = med("collect") + med("ppo")
+    out = {"mode": mode, "fps": statistics.median(r["frames"] / (r["collect"] + r["ppo"]) for r in rows),
+           "collect_s": med("collect"), "ppo_s": med("ppo"), "frames": rows[0]["frames"], "total": total}
+    if mode == "sync":
+        out["mpc_s"], out["net_s"] = med("MPC solve"), med("policy net")
+        out["env_s"] = out["collect_s"] - out["mpc_s"] - out["net_s"]
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batches", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--modes", nargs="+", default=["sync", "multisync"])
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    results = [run(m, args) for m in args.modes]
+    print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector, median of "
+          f"{args.batches} batches\n")
+    print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | policy net s | env (GSF+step) s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in results:
+        extra = (f"{r['mpc_s']:.3f} | {r['net_s']:.3f} | {r['env_s']:.3f}" if "mpc_s" in r
+                 else "— | — | —")
+        print(f"| {r['mode']} | {r['frames']} | {r['fps']:.0f} | {r['collect_s']:.3f} | "
+              f"{r['ppo_s']:.3f} | {extra} |")
+    if len(results) == 2:
+        print(f"\nmultisync / sync throughput ratio: {results[1]['fps'] / results[0]['fps']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
