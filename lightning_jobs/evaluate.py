@@ -19,7 +19,6 @@ sys.path[:] = [p for p in sys.path if _Path(p or ".").resolve() != _Path(__file_
 
 import argparse
 import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -40,12 +39,42 @@ def parse_args(argv=None):
     p.add_argument("--perturbation", choices=["noise", "action_delay", "param_delay"])
     p.add_argument("--level", type=float, help="perturbation level (σ in m, or K in steps)")
     p.add_argument("--gifs", type=int, default=1, help="GIFs per cell (first episodes); 0 = none")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (per worker)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes the cells are split across (2 = both cores; use --threads 1)")
+    p.add_argument("--checkpoint", help="policy file for srl_mpc (default: the shipped policy)")
     p.add_argument("--out", default="outputs/eval", help="output directory")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
     p.add_argument("--no-mlflow", action="store_true", help="skip MLflow logging")
     return p.parse_args(argv)
+
+
+def run_cell(args: dict, name: str, n: int):
+    """Evaluate one (controller, N) cell; returns (summary, GIF paths). Runs in a worker too."""
+    torch.set_num_threads(args["threads"])
+    from srl_mpc_tensordict.evaluation import evaluate
+    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
+    from srl_mpc_tensordict.render import save_gif
+
+    kw = {}
+    if name in MPC_CONTROLLERS and args["formulation"] != "default":
+        kw["formulation"] = args["formulation"]
+    if name == "srl_mpc" and args.get("checkpoint"):
+        kw["checkpoint"] = args["checkpoint"]
+    t0 = time.time()
+    res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
+                   seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),
+                   perturbation=args["perturbation"], level=args["level"],
+                   record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
+    s = res.summary
+    s["wall_s"] = round(time.time() - t0, 1)
+    print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
+          f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
+          f"ctrl {s['ctrl_ms_mean']:.3f} ms/robot  ({s['wall_s']:.0f} s)", flush=True)
+    out = Path(args["out"])
+    gifs = [save_gif(fr, out / f"{name}_N{n}_ep{ep}.gif", every=3) for ep, fr in res.frames.items()]
+    return s, gifs
 
 
 def main(argv=None):
@@ -54,11 +83,8 @@ def main(argv=None):
         raise SystemExit("evaluate.py: --perturbation and --level go together (got "
                          f"--perturbation={args.perturbation!r}, --level={args.level!r})")
     torch.set_num_threads(args.threads)
-    from srl_mpc_tensordict.evaluation import evaluate
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
     from srl_mpc_tensordict.evaluation.tables import results_markdown, write_csv
-    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
-    from srl_mpc_tensordict.render import save_gif
     from srl_mpc_tensordict.tracking import start_run
 
     out = Path(args.out)
@@ -76,31 +102,29 @@ def main(argv=None):
         mlflow.log_params({k: str(v) for k, v in vars(args).items()})
     t_start = time.time()
     try:
-        for name in args.controllers:
-            for n in args.robots:
-                kw = {}
-                if name in MPC_CONTROLLERS and args.formulation != "default":
-                    kw["formulation"] = args.formulation
-                t0 = time.time()
-                res = evaluate(name, scenario=args.scenario, n_robots=n, episodes=args.episodes,
-                               seed=args.seed, num_envs=min(args.num_envs, args.episodes),
-                               perturbation=args.perturbation, level=args.level,
-                               record=list(range(args.gifs)), **kw)
-                s = res.summary
-                rows.append(s)
-                print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
-                      f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
-                      f"ctrl {s['ctrl_ms_mean']:.3f} ms/robot  ({time.time() - t0:.0f} s)", flush=True)
-                gifs = [save_gif(fr, out / f"{name}_N{n}_ep{ep}.gif", every=3)
-                        for ep, fr in res.frames.items()]
-                if run is not None:
-                    import mlflow
+        cells = [(name, n) for name in args.controllers for n in args.robots]
+        if args.workers > 1:
+            import concurrent.futures as cf
+            import multiprocessing as mp
 
-                    mlflow.log_metrics({f"{name}.N{n}.{k}": float(v) for k, v in s.items()
-                                        if isinstance(v, (int, float))})
-                    for g in gifs:
-                        mlflow.log_artifact(str(g), "gifs")
-                write_csv(rows, out / "results.csv", extra=extra)
+            pool = cf.ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"))
+            futures = [pool.submit(run_cell, vars(args), name, n) for name, n in cells]
+            results = (f.result() for f in futures)  # in cell order
+        else:
+            pool = None
+            results = (run_cell(vars(args), name, n) for name, n in cells)
+        for (name, n), (s, gifs) in zip(cells, results):
+            rows.append(s)
+            if run is not None:
+                import mlflow
+
+                mlflow.log_metrics({f"{name}.N{n}.{k}": float(v) for k, v in s.items()
+                                    if isinstance(v, (int, float))})
+                for g in gifs:
+                    mlflow.log_artifact(str(g), "gifs")
+            write_csv(rows, out / "results.csv", extra=extra)
+        if pool is not None:
+            pool.shutdown()
         (out / "results.md").write_text(results_markdown(rows, "Evaluation", command)
                                          + f"\nWall time: {time.time() - t_start:.0f} s\n")
         outcome_bars(rows, out / "outcomes.png")
