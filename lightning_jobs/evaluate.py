@@ -43,6 +43,9 @@ def parse_args(argv=None):
     p.add_argument("--workers", type=int, default=1,
                    help="processes the cells are split across (2 = both cores; use --threads 1)")
     p.add_argument("--checkpoint", help="policy file for srl_mpc (default: the shipped policy)")
+    p.add_argument("--srl-formulation", default="trained", choices=["trained", "current"],
+                   help="srl_mpc's MPC formulation: the one stored in its checkpoint, or the "
+                        "current Formulation() defaults")
     p.add_argument("--out", default="outputs/eval", help="output directory")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
@@ -60,6 +63,8 @@ def run_cell(args: dict, name: str, n: int):
     kw = {}
     if name in MPC_CONTROLLERS and args["formulation"] != "default":
         kw["formulation"] = args["formulation"]
+    if name == "srl_mpc" and args.get("srl_formulation") == "current" and "formulation" not in kw:
+        kw["formulation"] = "default"
     if name == "srl_mpc" and args.get("checkpoint"):
         kw["checkpoint"] = args["checkpoint"]
     t0 = time.time()

@@ -34,6 +34,8 @@ class TrainConfig:
         ckpt_every: Lightning checkpoint every this many batches (resume points).
         out_dir: checkpoints, exported policies and artifacts; tracking_uri, experiment, run_name:
             MLflow (default ``sqlite:///mlflow.db`` in the working directory).
+        init_from: start from the weights of a policy file (fine-tuning, e.g. after a formulation
+            change); None = fresh networks.
         threads: torch threads of the main process (1: on 2 shared cores, intra-op threads of
             the tiny networks and the env ops cost more in contention than they gain).
     """
@@ -67,6 +69,7 @@ class TrainConfig:
     experiment: str = "srl-mpc-train"
     run_name: str | None = None
     threads: int = 1
+    init_from: str | None = None
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",

@@ -107,6 +107,10 @@ class PPOModule(pl.LightningModule):
         self.limits = RobotLimits()
         self.param_space = ParamSpace()
         self.networks = PolicyNetworks()
+        if cfg.init_from:
+            from ..policy import read_policy_checkpoint
+
+            self.networks.load_state_dict(read_policy_checkpoint(cfg.init_from)["state_dict"])
         self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
                                           self.networks, cfg.solver)
         self.loss = ClipPPOLoss(
