@@ -164,8 +164,15 @@ def test_param_delay_changes_rule_controller_only_through_lambda():
 
 
 def test_noise_changes_gsfs_not_the_simulator():
+    from srl_mpc_tensordict.config import Formulation
+
+    # The default reference turns away from perceived neighbours ahead (avoid_turn_rad), so it
+    # legitimately sees the noise; with the turn off it must be exactly the noise-free reference.
+    form = Formulation(avoid_turn_rad=0.0)
+
     def run(transforms):
-        env = make_env("random_polygon", n_robots=6, num_envs=2, seed=11, transforms=transforms)
+        env = make_env("random_polygon", n_robots=6, num_envs=2, seed=11, transforms=transforms,
+                       formulation=form)
         td, out = env.reset(), []
         for t in range(6):
             td.set(K.ACTION, _commands(t, 2, 6))
