@@ -43,6 +43,8 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=100, help="episodes per cell")
     p.add_argument("--out", default="outputs/robustness", help="output directory")
     p.add_argument("--controller", default="srl_mpc", help="controller name (make_controller)")
+    p.add_argument("--checkpoint", default=None,
+                   help="srl_mpc policy file (default: the shipped policy)")
     p.add_argument("--robots", type=int, default=15, help="robots N")
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--scenario", default="random_polygon")
@@ -85,6 +87,13 @@ def cells(kinds=KINDS) -> list[tuple[str, float | int]]:
 _CONTROLLERS: dict = {}  # per process: built once (the MPC layer takes a while to construct)
 
 
+def _controller_kwargs(cfg: dict) -> dict:
+    """make_controller keywords: the policy file for srl_mpc when one is given."""
+    if cfg["controller"] == "srl_mpc" and cfg.get("checkpoint"):
+        return {"checkpoint": cfg["checkpoint"]}
+    return {}
+
+
 def run_cell(cfg: dict, kind: str, level) -> dict:
     """One cell: the summary row of ``evaluate`` plus ``wall_s``. Runs in a worker process.
 
@@ -99,7 +108,8 @@ def run_cell(cfg: dict, kind: str, level) -> dict:
     from srl_mpc_tensordict.modules.registry import make_controller
 
     if cfg["controller"] not in _CONTROLLERS:
-        _CONTROLLERS[cfg["controller"]] = make_controller(cfg["controller"])
+        _CONTROLLERS[cfg["controller"]] = make_controller(cfg["controller"],
+                                                          **_controller_kwargs(cfg))
 
     env_kwargs = {}
     if cfg["max_steps"] is not None:
@@ -243,7 +253,8 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = "python lightning_jobs/robustness.py " + " ".join(shlex.quote(a) for a in argv)
     try:
-        _CONTROLLERS[args.controller] = make_controller(args.controller)
+        _CONTROLLERS[args.controller] = make_controller(args.controller,
+                                                        **_controller_kwargs(vars(args)))
     except Exception as exc:  # noqa: BLE001 - any reason (no checkpoint, bad name) is reported
         hint = ""
         if args.controller == "srl_mpc":
@@ -264,7 +275,7 @@ def main(argv=None) -> int:
     todo = cells(args.perturbations)
     workers = min(args.workers, len(todo))
     cfg = {k: getattr(args, k) for k in ("controller", "scenario", "robots", "episodes", "seed",
-                                         "num_envs", "max_steps", "threads")}
+                                         "num_envs", "max_steps", "threads", "checkpoint")}
     print(f"robustness: {args.controller}, N = {args.robots}, {len(todo)} cells × {args.episodes} "
           f"episodes, {workers} worker(s) × {args.threads} thread(s) -> {out}", flush=True)
     run = None

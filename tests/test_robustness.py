@@ -62,19 +62,14 @@ def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path):
 
 
 def test_srl_mpc_without_checkpoint_says_so(tmp_path):
-    from srl_mpc_tensordict.modules.registry import make_controller
-
-    try:
-        make_controller("srl_mpc")
-    except Exception as exc:  # noqa: BLE001 - whatever makes it unavailable, the job must say so
-        print(f"srl_mpc unavailable: {exc}")
-    else:
-        pytest.skip("an srl_mpc checkpoint is available")
-    proc = subprocess.run([str(SCRIPT), "1", str(tmp_path / "o"), "--no-mlflow"], cwd=tmp_path,
+    missing = tmp_path / "no_such_policy.pt"
+    proc = subprocess.run([str(SCRIPT), "1", str(tmp_path / "o"), "--no-mlflow", "--checkpoint",
+                           str(missing)], cwd=tmp_path,
                           env=_env(tmp_path), capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 2
     assert "cannot build controller 'srl_mpc'" in proc.stderr
     assert "--controller manual_mpc" in proc.stderr
+    assert str(missing) in proc.stderr
 
 
 def test_cell_failure_exits_nonzero(tmp_path, capsys):
