@@ -118,8 +118,8 @@ def main(argv=None):
         return save_policy_checkpoint(path, module.networks, module.formulation, module.limits,
                                       module.param_space, summary=summary, config=cfg.to_dict())
 
-    def on_validate(mod):
-        res = validate(mod, record=False)
+    def on_validate(mod, record: bool = False):
+        res = validate(mod, record=record)
         s = res.summary
         last_val.clear()
         last_val.update({k: s[k] for k in ("success", "collision", "timeout", "speed_mean",
@@ -134,6 +134,7 @@ def main(argv=None):
         if s["success"] >= mod.best_val_success:
             mod.best_val_success = float(s["success"])
             export(out / "best_policy.pt")
+        return res
 
     module.val_callback = on_validate
     steps_per_batch = cfg.epochs * module.n_minibatches  # optimizer steps (Lightning global_step)
@@ -153,17 +154,10 @@ def main(argv=None):
     trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
 
     # Final validation (with a recorded episode for the GIF), exports and artifacts.
-    res = validate(module, record=True) if cfg.val_every else None
-    if res is not None:
-        s = res.summary
-        last_val.update({k: s[k] for k in ("success", "collision", "timeout", "speed_mean",
-                                           "time_mean", "episodes", "seed", "robots")})
-        if res.frames:
-            gif = save_gif(next(iter(res.frames.values())), out / "artifacts" / "validation.gif", every=2)
-            client.log_artifact(rid, str(gif), "media")
-        if s["success"] >= module.best_val_success:
-            module.best_val_success = float(s["success"])
-            export(out / "best_policy.pt")
+    res = on_validate(module, record=True) if cfg.val_every else None
+    if res is not None and res.frames:
+        gif = save_gif(next(iter(res.frames.values())), out / "artifacts" / "validation.gif", every=2)
+        client.log_artifact(rid, str(gif), "media")
     final = export(out / "policy.pt")
     module.networks.eval()
     trace = reactive_pair_trace(deploy_controller(module))
