@@ -73,7 +73,7 @@ def run(mode: str, args) -> dict:
             break
     col.shutdown()
     rows = rows[args.warmup:]
-    med = lambda k: statistics.median(r.get(k, float("nan")) for r in rows)  # noqa: E731
+    med = lambda k: statistics.median(r.get(k, float("nan")) for r in rows)
     total = med("collect") + med("ppo")
     out = {"mode": mode, "fps": statistics.median(r["frames"] / (r["collect"] + r["ppo"]) for r in rows),
            "collect_s": med("collect"), "ppo_s": med("ppo"), "frames": rows[0]["frames"], "total": total}
