@@ -35,7 +35,7 @@ def main(argv=None):
 
     ctrl = make_controller(args.controller)
     env = make_env(args.scenario, n_robots=args.robots, num_envs=1, seed=args.seed,
-                   formulation=ctrl.formulation)
+                   **ctrl.env_kwargs())
     from tqdm.auto import tqdm
 
     bar = tqdm(total=args.steps, desc="demo rollout", unit="step")

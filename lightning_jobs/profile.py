@@ -183,7 +183,7 @@ def profile_cell(controller, n_robots: int, num_envs: int, episodes: int, steps:
     from srl_mpc_tensordict.envs import make_env
 
     env = make_env("random_polygon", n_robots=n_robots, num_envs=num_envs, seed=seed,
-                   formulation=controller.formulation)
+                   **controller.env_kwargs())
     scale = 1e3 / (num_envs * n_robots)
     ctrl, obs, gsf, step = [], [], [], []
     with _timed_env(env) as (obs_timer, gsf_timer), torch.no_grad():

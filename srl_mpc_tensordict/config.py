@@ -170,7 +170,11 @@ class Formulation:
 
 @dataclass(frozen=True)
 class ParamSpace:
-    """λ = [w_p, w_u, d_safe]: initial value, admissible box Λ and increment bounds (SPEC §5)."""
+    """λ = [w_p, w_u, d_safe]: initial value, admissible box Λ and increment bounds (SPEC §5).
+
+    ``initial`` is the paper's (1.0, 1.0, 0.2 m); ``MANUAL_INITIAL`` = manual_mpc's setting is the
+    documented alternative (a policy that outputs Δλ = 0 then *is* manual_mpc).
+    """
 
     initial: tuple[float, float, float] = (1.0, 1.0, 0.2)
     low: tuple[float, float, float] = (0.01, 0.1, 0.2)
@@ -178,10 +182,36 @@ class ParamSpace:
     delta_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
     delta_high: tuple[float, float, float] = (0.5, 0.5, 0.1)
 
+    def __post_init__(self):
+        for field_name in ("initial", "low", "high", "delta_low", "delta_high"):
+            value = getattr(self, field_name)
+            if len(value) != 3:
+                raise ValueError(f"ParamSpace: {field_name}={value} must have 3 entries "
+                                 "(w_p, w_u, d_safe)")
+        for i, name in enumerate(("w_p", "w_u", "d_safe")):
+            lo, hi, x = self.low[i], self.high[i], self.initial[i]
+            if not lo <= hi:
+                raise ValueError(f"ParamSpace: low {name}={lo} must be <= high {name}={hi}")
+            if not lo <= x <= hi:
+                raise ValueError(f"ParamSpace: initial {name}={x} is outside Λ = [{lo}, {hi}]")
+            if not self.delta_low[i] <= 0 <= self.delta_high[i]:
+                raise ValueError(f"ParamSpace: increment bounds of {name} "
+                                 f"[{self.delta_low[i]}, {self.delta_high[i]}] must contain 0")
+
+
+MANUAL_INITIAL = (0.01, 10.0, 0.2)  # manual_mpc's (w_p, w_u, d_safe) (SPEC §6)
+
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Per-robot reward constants (paper eq. rl_reward, Table rl_parameters)."""
+    """Per-robot reward constants (paper eq. rl_reward, Table rl_parameters).
+
+    ``progress`` is ours (0 = the paper's reward): + ``progress`` per metre the robot's distance to
+    its goal shrank during the step (negative when it grew). The paper's reward pays for arrival
+    only; with γ = 0.99 an arrival more than ~100 steps away is worth little, so a policy can learn
+    to stall (timeouts are truncations, not penalised). A dense progress term removes that
+    shortcut.
+    """
 
     arrival: float = 40.0
     collision: float = 80.0
@@ -190,6 +220,7 @@ class RewardConfig:
     d_safe_min_m: float = 0.2
     d_safe_max_m: float = 1.0
     eps_d_m: float = 0.01
+    progress: float = 0.0
 
 
 def _choice(name: str, value, allowed):
@@ -197,4 +228,4 @@ def _choice(name: str, value, allowed):
         raise ValueError(f"Formulation: {name}={value!r} is not allowed; allowed: {allowed}")
 
 
-__all__ = ["Formulation", "ParamSpace", "RewardConfig", "RobotLimits", "field"]
+__all__ = ["MANUAL_INITIAL", "Formulation", "ParamSpace", "RewardConfig", "RobotLimits", "field"]

@@ -221,3 +221,25 @@ def test_unknown_scenario_and_unplaceable_n():
 
     with pytest.raises(ValueError, match="could not place n_robots=400"):
         make_env("random_polygon", n_robots=400, world=WorldConfig(max_tries=20, max_world_tries=2))
+
+
+def test_progress_reward_is_the_goal_distance_gained():
+    from srl_mpc_tensordict.config import RewardConfig
+
+    robots = [{"start": [1, 5, 0], "goal": [9, 5], "footprint": SQ},
+              {"start": [5, 1, 0.5], "goal": [5, 9], "footprint": SQ}]
+    rewards = {}
+    for k in (0.0, 2.5):
+        env = make_env("custom", robots=robots, reward=RewardConfig(progress=k))
+        td = env.reset()
+        for _ in range(3):  # accelerate: the per-step Δv bound keeps the first steps short
+            td.set(K.ACTION, torch.tensor([[[1.0, 0.0], [1.0, 0.3]]]))
+            td = env.step(td)
+            start = td[K.STATE][0, :, :2].double()
+            td = td["next"]
+        end = td[K.STATE][0, :, :2].double()
+        rewards[k] = td[K.REWARD][0, :, 0].double()
+    goal = torch.tensor([[9.0, 5.0], [5.0, 9.0]], dtype=torch.float64)
+    gained = (start - goal).norm(dim=-1) - (end - goal).norm(dim=-1)
+    assert (gained > 0).all()
+    assert torch.allclose(rewards[2.5] - rewards[0.0], 2.5 * gained, atol=1e-5)

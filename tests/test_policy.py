@@ -219,3 +219,57 @@ def test_shipped_policy_loads_by_default_and_drives():
     assert torch.isfinite(td.get(K.ACTION)).all() and (td.get(K.MPC_STATUS) == 0).all()
     with pytest.raises(FileNotFoundError, match="does not exist"):
         make_controller("srl_mpc", checkpoint="no/such/policy.pt")
+
+
+def test_untrained_policy_from_manual_initial_lambda_is_manual_mpc():
+    """Δλ = 0 at the mode of a fresh actor, so starting from manual_mpc's λ reproduces manual_mpc
+    action for action (oracle: the fixed-parameter controller)."""
+    from srl_mpc_tensordict.config import MANUAL_INITIAL, Formulation
+    from srl_mpc_tensordict.modules.params import ParameterUpdate
+    from srl_mpc_tensordict.modules.registry import Controller, make_controller
+    from srl_mpc_tensordict.policy import DeterministicActor
+    from torchrl.envs.utils import step_mdp
+
+    torch.manual_seed(3)
+    space = ParamSpace(initial=MANUAL_INITIAL)
+    pol = make_srl_mpc_policy(Formulation(), params=space, networks=PolicyNetworks(-1.5))
+    srl = Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(space), pol.mpc,
+                     formulation=Formulation(), params=space)
+    manual = make_controller("manual_mpc")
+    tds = {}
+    for name, ctrl in (("srl", srl), ("manual", manual)):
+        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=11, **ctrl.env_kwargs())
+        td, actions = env.reset(), []
+        with torch.no_grad():
+            for _ in range(15):
+                td = env.step(ctrl(td))
+                actions.append(td[K.ACTION].clone())
+                td = step_mdp(td)
+        tds[name] = (torch.stack(actions), td)
+    assert torch.allclose(tds["srl"][0], tds["manual"][0], atol=1e-6)
+    lam = tds["srl"][1][K.MPC_PARAMS]
+    assert torch.allclose(lam, torch.tensor(MANUAL_INITIAL).expand_as(lam))
+
+
+def test_initial_lambda_travels_with_the_checkpoint(tmp_path):
+    from srl_mpc_tensordict.config import MANUAL_INITIAL, Formulation, RobotLimits
+
+    space = ParamSpace(initial=MANUAL_INITIAL)
+    path = save_policy_checkpoint(tmp_path / "p.pt", PolicyNetworks(), Formulation(), RobotLimits(),
+                                  space)
+    ctrl = load_srl_mpc(path)
+    assert ctrl.params == space
+    td = make_env("random_polygon", n_robots=4, num_envs=1, seed=2, **ctrl.env_kwargs()).reset()
+    assert torch.allclose(td[K.MPC_PARAMS], torch.tensor(MANUAL_INITIAL).expand(1, 4, 3))
+
+
+def test_lambda_space_and_train_config_reject_bad_values():
+    with pytest.raises(ValueError, match=r"initial w_u=20.0 is outside"):
+        ParamSpace(initial=(0.5, 20.0, 0.2))
+    with pytest.raises(ValueError, match=r"lambda0 .*d_safe=0.1 is outside"):
+        TrainConfig(lambda0_d_safe=0.1)
+    with pytest.raises(ValueError, match="init_log_scale=1.0"):
+        TrainConfig(init_log_scale=1.0)
+    cfg = TrainConfig(lambda0_w_p=0.01, lambda0_w_u=10.0, reward_progress=1.5)
+    assert cfg.param_space().initial == (0.01, 10.0, 0.2)
+    assert cfg.reward_config().progress == 1.5

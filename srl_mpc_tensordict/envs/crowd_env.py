@@ -360,6 +360,7 @@ class PolygonCrowdEnv(EnvBase):
         w = torch.where(active, w, torch.zeros_like(w))
         th = self._state[..., 2]
         dt = lim.dt_s
+        d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
         self._state = self._state + torch.stack(
             [dt * v * torch.cos(th), dt * v * torch.sin(th), dt * w], -1
         )
@@ -375,7 +376,8 @@ class PolygonCrowdEnv(EnvBase):
         world_v = to_world(self._foot, self._state)
         nearest, contact = self._nearest(world_v)
         new_col = contact & active
-        at_goal = (self._state[..., :2] - self._goal).norm(dim=-1) < self.world.goal_tolerance_m
+        d_goal_after = (self._state[..., :2] - self._goal).norm(dim=-1)
+        at_goal = d_goal_after < self.world.goal_tolerance_m
         new_arr = at_goal & active & ~new_col
         self._collided |= new_col
         self._arrived |= new_arr
@@ -393,6 +395,8 @@ class PolygonCrowdEnv(EnvBase):
         l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
         reward = (rc.arrival * new_arr - rc.collision * new_col - rc.step * active
                   - rc.safe * l_safe * active)
+        if rc.progress:
+            reward = reward + rc.progress * (d_goal_before - d_goal_after) * active
 
         out = self._observe(world_v=world_v, nearest=nearest)
         out.set(K.REWARD, reward[..., None].float())

@@ -164,8 +164,11 @@ def evaluate(
         raise ValueError(f"episodes={episodes} must be >= 1")
     num_envs = num_envs or min(episodes, 16)
     kwargs = dict(env_kwargs or {})
+    env_kw = controller.env_kwargs() if hasattr(controller, "env_kwargs") else {}
     if getattr(controller, "formulation", None) is not None:
-        kwargs.setdefault("formulation", controller.formulation)
+        env_kw.setdefault("formulation", controller.formulation)
+    for k, v in env_kw.items():
+        kwargs.setdefault(k, v)
     transforms = []
     if perturbation is not None:
         from ..envs.perturbations import make_perturbation

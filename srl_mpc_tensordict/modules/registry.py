@@ -11,7 +11,7 @@ import dataclasses
 
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
-from ..config import Formulation, RobotLimits
+from ..config import Formulation, ParamSpace, RobotLimits
 
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
 BASELINES = ("orca", "avocado", "vo_polytope")
@@ -26,10 +26,23 @@ RULE_SWITCHED_PARAMS = (1.0, 0.1, 0.20)
 class Controller(TensorDictSequential):
     """A named controller pipeline; ``reset()`` clears per-episode state of its modules."""
 
-    def __init__(self, name: str, *modules, formulation: Formulation | None = None):
+    def __init__(self, name: str, *modules, formulation: Formulation | None = None,
+                 params: ParamSpace | None = None):
         super().__init__(*modules)
         self.name = name
         self.formulation = formulation
+        self.params = params
+
+    def env_kwargs(self) -> dict:
+        """``make_env`` keywords this controller needs: the ``formulation`` its env must produce
+        observations for and, for a learned controller, the λ ``params`` (initial value) it was
+        trained with."""
+        out = {}
+        if self.formulation is not None:
+            out["formulation"] = self.formulation
+        if self.params is not None:
+            out["params"] = self.params
+        return out
 
     def reset(self):
         for m in self.module:

@@ -40,10 +40,10 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "s
 class PolicyNetworks(nn.Module):
     """All trainable weights: the shared GSF encoder, the actor head and the critic head."""
 
-    def __init__(self):
+    def __init__(self, init_log_scale: float = -1.0):
         super().__init__()
         self.encoder = GSFEncoder()
-        self.actor = ActorHead(self.encoder.out_dim)
+        self.actor = ActorHead(self.encoder.out_dim, init_log_scale=init_log_scale)
         self.critic = CriticHead(self.encoder.out_dim)
 
 
@@ -191,7 +191,7 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
     from ..modules.params import ParameterUpdate
 
     ctrl = Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(params), pol.mpc,
-                      formulation=form)
+                      formulation=form, params=params)
     ctrl.checkpoint = ckpt
     return ctrl
 

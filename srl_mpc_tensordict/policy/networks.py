@@ -48,13 +48,15 @@ class ActorHead(nn.Module):
     The log-scale is clamped to [−5, 0] (paper Table rl_parameters); returns ``(loc, scale)``.
     """
 
-    def __init__(self, in_dim: int = FEATURE_DIM + 4, hidden: int = HIDDEN_DIM):
+    def __init__(self, in_dim: int = FEATURE_DIM + 4, hidden: int = HIDDEN_DIM,
+                 init_log_scale: float = -1.0):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(), nn.Linear(hidden, 6))
-        # Start close to "no change" with moderate exploration (scale e^-1 on the tanh pre-image).
+        # Start at "no change" (loc 0 → Δλ = 0 at the mode, the bounds being symmetric) with
+        # moderate exploration (scale e^init_log_scale on the tanh pre-image).
         nn.init.zeros_(self.net[-1].weight)
         with torch.no_grad():
-            self.net[-1].bias.copy_(torch.tensor([0.0, 0.0, 0.0, -1.0, -1.0, -1.0]))
+            self.net[-1].bias.copy_(torch.tensor([0.0] * 3 + [float(init_log_scale)] * 3))
 
     def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, log_scale = self.net(feature).chunk(2, -1)

@@ -18,7 +18,7 @@ def deploy_controller(module):
 
     pol = module.policy
     return Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(module.param_space),
-                      pol.mpc, formulation=module.formulation)
+                      pol.mpc, formulation=module.formulation, params=module.param_space)
 
 
 def validate(module, record: bool = False):
@@ -51,7 +51,7 @@ def reactive_pair_trace(controller, steps: int = 120) -> dict:
     app_reactive_pair_parameters). Returns arrays (steps, 2) keyed w_p, w_u, d_safe, nearest."""
     from ..envs import make_env
 
-    env = make_env("custom", robots=HEAD_ON_PAIR, formulation=controller.formulation)
+    env = make_env("custom", robots=HEAD_ON_PAIR, **controller.env_kwargs())
     td = env.reset()
     if hasattr(controller, "reset"):
         controller.reset()

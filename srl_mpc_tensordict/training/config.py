@@ -38,6 +38,12 @@ class TrainConfig:
             change); None = fresh networks.
         threads: torch threads of the main process (1: on 2 shared cores, intra-op threads of
             the tiny networks and the env ops cost more in contention than they gain).
+        lambda0_w_p, lambda0_w_u, lambda0_d_safe: initial λ of every robot (paper: 1.0, 1.0,
+            0.2 m; manual_mpc's 0.01, 10.0, 0.2 m makes the untrained policy equal manual_mpc).
+            Stored in the exported policy, so evaluation starts robots from the same λ.
+        reward_progress: reward per metre of progress towards the goal (0 = the paper's reward;
+            see ``RewardConfig.progress``).
+        init_log_scale: initial log-scale of the pre-tanh Δλ Gaussian of fresh networks (−1).
     """
 
     frames: int = 10_000_000
@@ -70,6 +76,11 @@ class TrainConfig:
     run_name: str | None = None
     threads: int = 1
     init_from: str | None = None
+    lambda0_w_p: float = 1.0
+    lambda0_w_u: float = 1.0
+    lambda0_d_safe: float = 0.2
+    reward_progress: float = 0.0
+    init_log_scale: float = -1.0
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
@@ -87,6 +98,24 @@ class TrainConfig:
             raise ValueError("TrainConfig: val_seed=100 is the test seed; pick another family")
         if self.val_every < 0:
             raise ValueError(f"TrainConfig: val_every={self.val_every} must be >= 0")
+        if not -5.0 <= self.init_log_scale <= 0.0:
+            raise ValueError(f"TrainConfig: init_log_scale={self.init_log_scale} must be in "
+                             "[-5, 0] (the actor's log-scale clamp)")
+        try:
+            self.param_space()
+        except ValueError as err:
+            raise ValueError(f"TrainConfig: lambda0 {err}") from None
+
+    def param_space(self):
+        """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
+        from ..config import ParamSpace
+
+        return ParamSpace(initial=(self.lambda0_w_p, self.lambda0_w_u, self.lambda0_d_safe))
+
+    def reward_config(self):
+        from ..config import RewardConfig
+
+        return RewardConfig(progress=self.reward_progress)
 
     @property
     def steps_per_batch(self) -> int:

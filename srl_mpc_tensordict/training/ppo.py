@@ -23,7 +23,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from .. import keys as K
-from ..config import Formulation, ParamSpace, RobotLimits
+from ..config import Formulation, RobotLimits
 from ..policy import LOG_PROB, VALUE, PolicyNetworks, make_srl_mpc_policy
 from .config import TrainConfig
 
@@ -35,13 +35,14 @@ _LOSS_KEYS = [K.OBS_GSF, K.OBS_SELF, K.DELTA_PARAMS, LOG_PROB, ADVANTAGE, VALUE_
 
 def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int):
     """Training worlds (``mode="training"``: per-robot respawn, parked arrivals) with a per-robot
-    running return."""
+    running return; λ space and reward from ``cfg``."""
     from torchrl.envs import RewardSum
 
     from ..envs import make_env
 
     return make_env(cfg.scenario, n_robots=cfg.n_robots, num_envs=cfg.num_envs, seed=seed,
-                    mode="training", formulation=formulation,
+                    mode="training", formulation=formulation, params=cfg.param_space(),
+                    reward=cfg.reward_config(),
                     transforms=[RewardSum(in_keys=[K.REWARD], out_keys=[EPISODE_RETURN],
                                           reset_keys=[K.RESET])])
 
@@ -105,8 +106,8 @@ class PPOModule(pl.LightningModule):
         self.save_hyperparameters(cfg.to_dict())
         self.formulation = Formulation.preset(cfg.formulation)
         self.limits = RobotLimits()
-        self.param_space = ParamSpace()
-        self.networks = PolicyNetworks()
+        self.param_space = cfg.param_space()
+        self.networks = PolicyNetworks(init_log_scale=cfg.init_log_scale)
         if cfg.init_from:
             from ..policy import read_policy_checkpoint
 
