@@ -50,6 +50,10 @@ def parse_args(argv=None):
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
     p.add_argument("--no-mlflow", action="store_true", help="skip MLflow logging")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the cells already in OUT/results.csv (same controller, scenario, N, "
+                        "episodes, seed, perturbation level) and run only the missing ones; the "
+                        "CSV must come from the same settings (checkpoint, formulation)")
     return p.parse_args(argv)
 
 
@@ -89,7 +93,7 @@ def main(argv=None):
                          f"--perturbation={args.perturbation!r}, --level={args.level!r})")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
-    from srl_mpc_tensordict.evaluation.tables import results_markdown, write_csv
+    from srl_mpc_tensordict.evaluation.tables import read_csv, results_markdown, write_csv
     from srl_mpc_tensordict.tracking import start_run
 
     out = Path(args.out)
@@ -108,17 +112,33 @@ def main(argv=None):
     t_start = time.time()
     try:
         cells = [(name, n) for name in args.controllers for n in args.robots]
+        done = {}
+        if args.resume and (out / "results.csv").is_file():
+            for r in read_csv(out / "results.csv"):
+                same = (r.get("scenario") == args.scenario and r.get("episodes") == args.episodes
+                        and r.get("seed") == args.seed
+                        and (not extra or (r.get("perturbation") == args.perturbation
+                                           and float(r.get("level")) == args.level)))
+                if same:
+                    done[(r["controller"], r["robots"])] = r
+            kept = [c for c in cells if c in done]
+            print(f"--resume: keeping {len(kept)} cells from {out / 'results.csv'}: {kept}")
+        todo = [c for c in cells if c not in done]
         if args.workers > 1:
             import concurrent.futures as cf
             import multiprocessing as mp
 
             pool = cf.ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"))
-            futures = [pool.submit(run_cell, vars(args), name, n) for name, n in cells]
-            results = (f.result() for f in futures)  # in cell order
+            futures = {c: pool.submit(run_cell, vars(args), *c) for c in todo}
+            results = (done[c] if c in done else futures[c].result() for c in cells)  # in order
         else:
             pool = None
-            results = (run_cell(vars(args), name, n) for name, n in cells)
-        for (name, n), (s, gifs) in zip(cells, results):
+            results = (done[c] if c in done else run_cell(vars(args), *c) for c in cells)
+        for (name, n), res in zip(cells, results):
+            if (name, n) in done:
+                rows.append(res)
+                continue
+            s, gifs = res
             rows.append(s)
             if run is not None:
                 import mlflow
@@ -127,7 +147,8 @@ def main(argv=None):
                                     if isinstance(v, (int, float))})
                 for g in gifs:
                     mlflow.log_artifact(str(g), "gifs")
-            write_csv(rows, out / "results.csv", extra=extra)
+            pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
+            write_csv(rows + pending, out / "results.csv", extra=extra)
         if pool is not None:
             pool.shutdown()
         (out / "results.md").write_text(results_markdown(rows, "Evaluation", command)

@@ -42,6 +42,21 @@ def write_csv(rows: list[dict], path: str | Path, extra: tuple[str, ...] = ()) -
     return path
 
 
+def read_csv(path: str | Path) -> list[dict]:
+    """Rows of a ``results.csv`` written by :func:`write_csv`, numbers parsed back to int/float."""
+
+    def num(v: str):
+        for kind in (int, float):
+            try:
+                return kind(v)
+            except ValueError:
+                pass
+        return v
+
+    with Path(path).open(newline="") as f:
+        return [{k: num(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
 def _sct(r) -> str:
     return f"{r['success']:.0f} / {r['collision']:.0f} / {r['timeout']:.0f}"
 
