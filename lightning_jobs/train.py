@@ -9,7 +9,8 @@
 Every TrainConfig field is a flag (see below). MLflow: ``--tracking-uri`` > ``$MLFLOW_TRACKING_URI`` >
 ``sqlite:///mlflow.db`` in the working directory. Outputs under ``--out-dir``: ``checkpoints/``
 (Lightning, resumable), ``policy.pt`` / ``best_policy.pt`` (the deployable policy files that
-``make_controller("srl_mpc", checkpoint=...)`` loads), ``artifacts/`` (GIF, reactive-pair plot).
+``make_controller("srl_mpc", checkpoint=...)`` loads), ``validated/policy_batchNNNNNN.pt`` (every
+validated policy), ``artifacts/`` (GIF, reactive-pair plot).
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def main(argv=None):
         print(f"\n[val @ {mod.frames_done:,} frames] success/collision/timeout = "
               f"{s['success']:.0f}/{s['collision']:.0f}/{s['timeout']:.0f} % "
               f"(N={cfg.val_robots}, {cfg.val_episodes} episodes, seed {cfg.val_seed})")
+        # Every validated policy is kept (≈ 55 kB each), so candidates can be re-evaluated later
+        # on more episodes instead of trusting one noisy validation.
+        export(out / "validated" / f"policy_batch{mod.batches_done:06d}.pt")
         if s["success"] >= mod.best_val_success:
             mod.best_val_success = float(s["success"])
             export(out / "best_policy.pt")
