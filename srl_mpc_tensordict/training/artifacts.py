@@ -86,7 +86,10 @@ def plot_reactive_pair(trace: dict, path) -> Path:
     labels = {"w_p": "$w_p$", "w_u": "$w_u$", "d_safe": "$d_{safe}$ [m]", "nearest": "nearest [m]"}
     for ax, key in zip(axes, ("w_p", "w_u", "d_safe", "nearest")):
         for r in range(trace[key].shape[1]):
-            ax.plot(t, np.minimum(trace[key][:, r], 5.0), label=f"robot {r}")
+            y = trace[key][:, r]
+            if key == "nearest":  # "no neighbour" is reported as a huge distance
+                y = np.minimum(y, 10.0)
+            ax.plot(t, y, label=f"robot {r}")
         ax.set_ylabel(labels[key])
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
