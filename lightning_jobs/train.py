@@ -108,6 +108,10 @@ def main(argv=None):
         client.set_tag(rid, "command", command)
     else:
         client.set_tag(rid, f"resume.{int(time.time())}", command)
+        # The run's params are the original config; MLflow refuses to change a logged param, so
+        # a resume that changes a field (e.g. --frames to extend training) must not re-log them.
+        # The resume command above records what changed.
+        module._log_hyperparams = False
 
     last_val: dict = {}
 

@@ -42,12 +42,13 @@ def test_sigkill_then_resume_continues_the_same_mlflow_run(tmp_path):
     killed_at = state["frames_done"]
     assert 0 < killed_at < 2400
 
-    proc, _ = _train(tmp_path, "--resume")
+    # Resuming may change a field (here: extend training); the MLflow run keeps its params.
+    proc, _ = _train(tmp_path, "--resume", "--frames", "2600")
     out, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, out
     assert "resuming from" in out
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["frames"] >= 2400
+    assert summary["frames"] >= 2600
     assert summary["mlflow_run_id"] == state["mlflow_run_id"]
 
     import mlflow
