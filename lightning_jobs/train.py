@@ -157,7 +157,9 @@ def main(argv=None):
     )
     print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
           f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
-          f"{cfg.steps_per_batch} steps); MLflow {uri} run {rid}")
+          f"{cfg.steps_per_batch} steps"
+          f"{f' × {cfg.workers} workers' if cfg.collector == 'multisync' else ''}); "
+          f"MLflow {uri} run {rid}")
     trainer.fit(module, ckpt_path=str(ckpt_path) if ckpt_path else None)
     trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
 

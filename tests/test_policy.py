@@ -184,6 +184,11 @@ def test_train_config_cli_and_validation(tmp_path):
     cfg = config_from_args(args, str(tmp_path / "c.yaml"))
     assert (cfg.frames, cfg.num_envs, cfg.n_robots) == (5000, 3, 7)
     assert cfg.robot_frames_per_batch >= cfg.frames_per_batch
+    multi = TrainConfig(collector="multisync", workers=2, frames=10**6)
+    sync = TrainConfig(collector="sync", frames=10**6)
+    # A multisync batch holds one chunk per worker: half as many batches for the same frames.
+    assert multi.robot_frames_per_batch == 2 * sync.robot_frames_per_batch
+    assert multi.total_batches == -(-sync.total_batches // 2)
     (tmp_path / "bad.yaml").write_text("framez: 1\n")
     with pytest.raises(ValueError, match="framez"):
         config_from_args(p.parse_args([]), str(tmp_path / "bad.yaml"))

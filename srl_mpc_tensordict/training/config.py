@@ -125,7 +125,9 @@ class TrainConfig:
 
     @property
     def robot_frames_per_batch(self) -> int:
-        return self.steps_per_batch * self.num_envs * self.n_robots
+        """Robot-frames per PPO batch; a ``multisync`` batch holds one chunk from each worker."""
+        workers = self.workers if self.collector == "multisync" else 1
+        return self.steps_per_batch * self.num_envs * self.n_robots * workers
 
     @property
     def total_batches(self) -> int:

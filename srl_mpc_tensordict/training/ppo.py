@@ -180,6 +180,8 @@ class PPOModule(pl.LightningModule):
 
     def on_train_batch_start(self, batch, batch_idx):
         if self.frames_done >= self.cfg.frames:
+            # End the fit, not only this epoch: another epoch would build a new collector.
+            self.trainer.should_stop = True
             return -1
         return None
 
