@@ -107,11 +107,7 @@ def main(argv=None):
                                                      vars(module.formulation).items()}})
         client.set_tag(rid, "command", command)
     else:
-        client.set_tag(rid, f"resume.{int(time.time())}", command)
-        # The run's params are the original config; MLflow refuses to change a logged param, so
-        # a resume that changes a field (e.g. --frames to extend training) must not re-log them.
-        # The resume command above records what changed.
-        module._log_hyperparams = False
+        client.set_tag(rid, f"resume.{int(time.time())}", command)  # what the resume changed
 
     last_val: dict = {}
 

@@ -230,16 +230,14 @@ def test_untrained_policy_from_manual_initial_lambda_is_manual_mpc():
     """Δλ = 0 at the mode of a fresh actor, so starting from manual_mpc's λ reproduces manual_mpc
     action for action (oracle: the fixed-parameter controller)."""
     from srl_mpc_tensordict.config import MANUAL_INITIAL, Formulation
-    from srl_mpc_tensordict.modules.params import ParameterUpdate
-    from srl_mpc_tensordict.modules.registry import Controller, make_controller
-    from srl_mpc_tensordict.policy import DeterministicActor
+    from srl_mpc_tensordict.modules.registry import make_controller
+    from srl_mpc_tensordict.policy import deployed_controller
     from torchrl.envs.utils import step_mdp
 
     torch.manual_seed(3)
     space = ParamSpace(initial=MANUAL_INITIAL)
     pol = make_srl_mpc_policy(Formulation(), params=space, networks=PolicyNetworks(-1.5))
-    srl = Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(space), pol.mpc,
-                     formulation=Formulation(), params=space)
+    srl = deployed_controller(pol, Formulation(), space)
     manual = make_controller("manual_mpc")
     tds = {}
     for name, ctrl in (("srl", srl), ("manual", manual)):

@@ -164,11 +164,13 @@ def evaluate(
         raise ValueError(f"episodes={episodes} must be >= 1")
     num_envs = num_envs or min(episodes, 16)
     kwargs = dict(env_kwargs or {})
-    env_kw = controller.env_kwargs() if hasattr(controller, "env_kwargs") else {}
-    if getattr(controller, "formulation", None) is not None:
-        env_kw.setdefault("formulation", controller.formulation)
-    for k, v in env_kw.items():
-        kwargs.setdefault(k, v)
+    if hasattr(controller, "env_kwargs"):  # a registry Controller: formulation and λ space
+        env_kw = controller.env_kwargs()
+    elif getattr(controller, "formulation", None) is not None:  # any other module with one
+        env_kw = {"formulation": controller.formulation}
+    else:
+        env_kw = {}
+    kwargs = {**env_kw, **kwargs}
     transforms = []
     if perturbation is not None:
         from ..envs.perturbations import make_perturbation

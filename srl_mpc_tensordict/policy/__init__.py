@@ -120,6 +120,16 @@ class DeterministicActor(TensorDictModuleBase):
             return self.actor(tensordict)
 
 
+def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: ParamSpace):
+    """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC,
+    carrying the formulation and the λ space (initial λ) its envs must use."""
+    from ..modules.params import ParameterUpdate
+    from ..modules.registry import Controller
+
+    return Controller("srl_mpc", DeterministicActor(policy.actor), ParameterUpdate(params),
+                      policy.mpc, formulation=formulation, params=params)
+
+
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,
                            limits: RobotLimits, params: ParamSpace, summary: dict | None = None,
                            config: dict | None = None) -> Path:
@@ -166,8 +176,6 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
     ``formulation`` None uses the formulation the policy was trained with (stored in the
     checkpoint); a preset name or :class:`Formulation` overrides it, as do single fields.
     """
-    from ..modules.registry import Controller
-
     ckpt = read_policy_checkpoint(checkpoint)
     if isinstance(formulation, Formulation):
         form = formulation
@@ -187,11 +195,8 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
         raise ValueError(f"srl_mpc checkpoint={str(checkpoint or DEFAULT_CHECKPOINT)!r} does not "
                          f"match the policy networks: {err}") from err
     networks.eval()
-    pol = make_srl_mpc_policy(form, limits, params, networks, solver, solver_args)
-    from ..modules.params import ParameterUpdate
-
-    ctrl = Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(params), pol.mpc,
-                      formulation=form, params=params)
+    ctrl = deployed_controller(make_srl_mpc_policy(form, limits, params, networks, solver,
+                                                   solver_args), form, params)
     ctrl.checkpoint = ckpt
     return ctrl
 
@@ -201,6 +206,7 @@ __all__ = [
     "DeterministicActor",
     "PolicyNetworks",
     "SRLMPCPolicy",
+    "deployed_controller",
     "load_srl_mpc",
     "make_srl_mpc_policy",
     "read_policy_checkpoint",

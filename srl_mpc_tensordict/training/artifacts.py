@@ -12,13 +12,9 @@ from .. import keys as K
 
 def deploy_controller(module):
     """The current policy as an ``srl_mpc`` controller (deterministic actor) sharing its weights."""
-    from ..modules.params import ParameterUpdate
-    from ..modules.registry import Controller
-    from ..policy import DeterministicActor
+    from ..policy import deployed_controller
 
-    pol = module.policy
-    return Controller("srl_mpc", DeterministicActor(pol.actor), ParameterUpdate(module.param_space),
-                      pol.mpc, formulation=module.formulation, params=module.param_space)
+    return deployed_controller(module.policy, module.formulation, module.param_space)
 
 
 def validate(module, record: bool = False):

@@ -103,7 +103,10 @@ class PPOModule(pl.LightningModule):
         super().__init__()
         self.cfg = cfg
         self.automatic_optimization = False
-        self.save_hyperparameters(cfg.to_dict())
+        # logger=False: train.py logs the config (plus the formulation) once, on a fresh run; a
+        # resume that changes a field (e.g. --frames) must not re-log it, MLflow params being
+        # immutable.
+        self.save_hyperparameters(cfg.to_dict(), logger=False)
         self.formulation = Formulation.preset(cfg.formulation)
         self.limits = RobotLimits()
         self.param_space = cfg.param_space()
