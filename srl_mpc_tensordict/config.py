@@ -211,6 +211,14 @@ class RewardConfig:
     only; with γ = 0.99 an arrival more than ~100 steps away is worth little, so a policy can learn
     to stall (timeouts are truncations, not penalised). A dense progress term removes that
     shortcut.
+
+    ``barrier`` picks the distance the safety log-barrier measures against: ``"own"`` (the paper:
+    the robot's own d_safe, so raising d_safe is itself penalised) or ``"fixed"`` (always
+    ``d_safe_min_m``, so a larger d_safe costs nothing by itself and is judged only by the
+    collisions and stalls it causes or prevents).
+
+    ``timeout`` is ours (0 = the paper's reward): a one-off penalty when a training robot hits its
+    per-robot step limit (timeouts are otherwise free truncations).
     """
 
     arrival: float = 40.0
@@ -221,6 +229,18 @@ class RewardConfig:
     d_safe_max_m: float = 1.0
     eps_d_m: float = 0.01
     progress: float = 0.0
+    barrier: str = "own"
+    timeout: float = 0.0
+
+    def __post_init__(self):
+        if self.barrier not in ("own", "fixed"):
+            raise ValueError(f"RewardConfig: barrier={self.barrier!r} is not allowed; "
+                             "allowed: 'own', 'fixed'")
+        if not 0 < self.d_safe_min_m < self.d_safe_max_m:
+            raise ValueError(f"RewardConfig: need 0 < d_safe_min_m={self.d_safe_min_m} < "
+                             f"d_safe_max_m={self.d_safe_max_m}")
+        if self.timeout < 0:
+            raise ValueError(f"RewardConfig: timeout={self.timeout} must be >= 0 (a penalty)")
 
 
 def _choice(name: str, value, allowed):

@@ -243,3 +243,57 @@ def test_progress_reward_is_the_goal_distance_gained():
     gained = (start - goal).norm(dim=-1) - (end - goal).norm(dim=-1)
     assert (gained > 0).all()
     assert torch.allclose(rewards[2.5] - rewards[0.0], 2.5 * gained, atol=1e-5)
+
+
+@pytest.mark.parametrize("barrier", ["own", "fixed"])
+def test_safety_barrier_reference_distance(barrier):
+    """The barrier of paper eq. rl_reward, with d_near from shapely: ``own`` measures against the
+    robot's d_safe, ``fixed`` against d_safe_min_m (0.2 m) whatever d_safe the policy chose."""
+    from srl_mpc_tensordict.config import RewardConfig
+
+    # Two squares whose edges are 0.3 m apart, standing still; robot 0 uses d_safe 0.5 m.
+    robots = [{"start": [4.0, 5, 0], "goal": [1, 5], "footprint": SQ},
+              {"start": [4.7, 5, 0], "goal": [9, 5], "footprint": SQ}]
+    rc = RewardConfig(barrier=barrier)
+    env = make_env("custom", robots=robots, reward=rc)
+    td = env.reset()
+    td.set(K.ACTION, torch.zeros(1, 2, 2))
+    td.set(K.MPC_PARAMS, torch.tensor([[[1.0, 1.0, 0.5], [1.0, 1.0, 0.2]]]))
+    reward = env.step(td)["next", K.REWARD][0, :, 0].double()
+    d_near = shapely.Polygon(np.array(SQ) + [4.0, 5]).distance(shapely.Polygon(np.array(SQ) + [4.7, 5]))
+    assert d_near == pytest.approx(0.3)
+    d_ref = 0.5 if barrier == "own" else 0.2
+    barrier_0 = max(0.0, min(1.0, math.log(d_ref / d_near) / math.log(1.0 / 0.2))) * (d_near < d_ref)
+    assert reward[0].item() == pytest.approx(-rc.step - rc.safe * barrier_0, abs=1e-6)
+    assert reward[1].item() == pytest.approx(-rc.step, abs=1e-6)  # 0.3 m > its own 0.2 m
+    if barrier == "own":
+        assert barrier_0 > 0.3  # the case the two readings differ on
+
+
+def test_timeout_penalty_only_in_training_and_only_once():
+    from srl_mpc_tensordict.config import RewardConfig
+    from srl_mpc_tensordict.envs.scenarios import WorldConfig
+
+    robots = [{"start": [1, 5, 0], "goal": [9, 5], "footprint": SQ}]
+    for mode, expected in (("training", -0.05 - 7.0), ("evaluation", -0.05)):
+        env = make_env("custom", robots=robots, mode=mode, world=WorldConfig(max_steps=3),
+                       reward=RewardConfig(timeout=7.0))
+        td = env.reset()
+        rewards = []
+        for _ in range(3):
+            td.set(K.ACTION, torch.zeros(1, 1, 2))
+            td = env.step(td)
+            rewards.append(td["next", K.REWARD][0, 0, 0].item())
+            td = step_mdp(td)
+        assert rewards[:2] == pytest.approx([-0.05, -0.05])
+        assert rewards[2] == pytest.approx(expected)
+
+
+def test_bad_reward_config_is_rejected():
+    from srl_mpc_tensordict.config import RewardConfig
+    from srl_mpc_tensordict.training.config import TrainConfig
+
+    with pytest.raises(ValueError, match="barrier='nearest' is not allowed"):
+        RewardConfig(barrier="nearest")
+    with pytest.raises(ValueError, match="timeout=-1"):
+        TrainConfig(reward_timeout=-1.0)

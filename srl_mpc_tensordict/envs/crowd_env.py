@@ -389,7 +389,10 @@ class PolygonCrowdEnv(EnvBase):
         st["arrivals"] += new_arr.sum(1)
         st["collisions"] += new_col.sum(1)
 
-        d_safe = self._params[..., 2]
+        if rc.barrier == "own":
+            d_safe = self._params[..., 2]
+        else:
+            d_safe = torch.full_like(self._params[..., 2], rc.d_safe_min_m)
         d_near = nearest.clamp_max(1e6)
         ratio = torch.log(d_safe / d_near.clamp_min(rc.eps_d_m)) / math.log(rc.d_safe_max_m / rc.d_safe_min_m)
         l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
@@ -399,16 +402,19 @@ class PolygonCrowdEnv(EnvBase):
             reward = reward + rc.progress * (d_goal_before - d_goal_after) * active
 
         out = self._observe(world_v=world_v, nearest=nearest)
-        out.set(K.REWARD, reward[..., None].float())
         if self.mode == "training":
             timeout = active & ~stopped & (self._robot_steps >= self.world.max_steps)
             st["timeouts"] += timeout.sum(1)
+            if rc.timeout:
+                reward = reward - rc.timeout * timeout
             term = (new_arr | new_col)[..., None]
             trunc = (timeout | self._training_world_end()[:, None])[..., None] & ~term
+            out.set(K.REWARD, reward[..., None].float())
             out.set(K.TERMINATED, term)
             out.set(K.TRUNCATED, trunc)
             out.set(K.DONE, term | trunc)
         else:
+            out.set(K.REWARD, reward[..., None].float())
             fin = stopped[..., None]
             out.set(K.TERMINATED, fin.clone())
             out.set(K.TRUNCATED, torch.zeros_like(fin))

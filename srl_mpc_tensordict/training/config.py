@@ -43,6 +43,9 @@ class TrainConfig:
             Stored in the exported policy, so evaluation starts robots from the same λ.
         reward_progress: reward per metre of progress towards the goal (0 = the paper's reward;
             see ``RewardConfig.progress``).
+        reward_barrier: distance the safety log-barrier measures against, ``"own"`` d_safe (the
+            paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
+        reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
         init_log_scale: initial log-scale of the pre-tanh Δλ Gaussian of fresh networks (−1).
     """
 
@@ -80,6 +83,8 @@ class TrainConfig:
     lambda0_w_u: float = 1.0
     lambda0_d_safe: float = 0.2
     reward_progress: float = 0.0
+    reward_barrier: str = "own"
+    reward_timeout: float = 0.0
     init_log_scale: float = -1.0
 
     def __post_init__(self):
@@ -105,6 +110,10 @@ class TrainConfig:
             self.param_space()
         except ValueError as err:
             raise ValueError(f"TrainConfig: lambda0 {err}") from None
+        try:
+            self.reward_config()
+        except ValueError as err:
+            raise ValueError(f"TrainConfig: reward {err}") from None
 
     def param_space(self):
         """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
@@ -115,7 +124,8 @@ class TrainConfig:
     def reward_config(self):
         from ..config import RewardConfig
 
-        return RewardConfig(progress=self.reward_progress)
+        return RewardConfig(progress=self.reward_progress, barrier=self.reward_barrier,
+                            timeout=self.reward_timeout)
 
     @property
     def steps_per_batch(self) -> int:

@@ -1,0 +1,27 @@
+# Fine-tune of the shipped policy that lets it use d_safe (python lightning_jobs/train.py --config this-file).
+# Same as configs/srl_mpc_manual_init.yaml, plus:
+#   init_from       start from the policy trained with srl_mpc_manual_init.yaml.
+#   reward_barrier  "fixed": the safety log-barrier measures against 0.2 m, not the robot's own
+#                   d_safe. With the paper's "own" barrier a larger d_safe is penalised by itself,
+#                   and the first policy never left d_safe = 0.2 m, although a constant 0.3 m removes
+#                   the collisions at N = 20/25 (and adds stalls): d_safe is a real trade-off.
+#   reward_timeout  -20 when a training robot times out, so the stalls a large d_safe causes cost
+#                   something inside the discount horizon.
+init_from: srl_mpc_tensordict/checkpoints/srl_mpc.pt
+lambda0_w_p: 0.01
+lambda0_w_u: 10.0
+lambda0_d_safe: 0.2
+reward_progress: 1.0
+reward_barrier: fixed
+reward_timeout: 20.0
+init_log_scale: -1.5
+n_robots: 20
+num_envs: 4
+collector: multisync
+workers: 2
+val_robots: 20
+val_episodes: 32
+val_every: 150
+ckpt_every: 20
+out_dir: outputs/train_v3
+run_name: srl-mpc-dsafe
