@@ -46,6 +46,12 @@ def parse_args(argv=None):
     p.add_argument("--srl-formulation", default="trained", choices=["trained", "current"],
                    help="srl_mpc's MPC formulation: the one stored in its checkpoint, or the "
                         "current Formulation() defaults")
+    for flag, what in (("--w-p", "w_p"), ("--w-u", "w_u"), ("--d-safe", "d_safe [m]")):
+        p.add_argument(flag, type=float, default=None,
+                       help=f"fixed {what} for manual_mpc / dist_mpc (rule_mpc: its base setting)")
+    p.add_argument("--label", default=None,
+                   help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. "
+                        "'_wp1' writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc[w_p=1])")
     p.add_argument("--out", default="outputs/eval", help="output directory")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
@@ -55,6 +61,21 @@ def parse_args(argv=None):
                         "episodes, seed, perturbation level) and run only the missing ones; the "
                         "CSV must come from the same settings (checkpoint, formulation)")
     return p.parse_args(argv)
+
+
+def fixed_params(args: dict) -> dict:
+    """The ``--w-p/--w-u/--d-safe`` overrides given, as ``make_controller`` keywords."""
+    return {k: args[k] for k in ("w_p", "w_u", "d_safe") if args.get(k) is not None}
+
+
+def label(args: dict, name: str) -> str:
+    """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given)."""
+    lam = fixed_params(args)
+    if not lam:
+        return name
+    if args.get("label"):
+        return name + args["label"]
+    return name + "[" + ",".join(f"{k}={v:g}" for k, v in lam.items()) + "]"
 
 
 def run_cell(args: dict, name: str, n: int):
@@ -71,12 +92,14 @@ def run_cell(args: dict, name: str, n: int):
         kw["formulation"] = "default"
     if name == "srl_mpc" and args.get("checkpoint"):
         kw["checkpoint"] = args["checkpoint"]
+    kw.update(fixed_params(args))
     t0 = time.time()
     res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),
                    perturbation=args["perturbation"], level=args["level"],
                    record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
     s = res.summary
+    s["controller"] = label(args, name)
     s["wall_s"] = round(time.time() - t0, 1)
     print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
           f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
@@ -91,6 +114,13 @@ def main(argv=None):
     if (args.perturbation is None) != (args.level is None):
         raise SystemExit("evaluate.py: --perturbation and --level go together (got "
                          f"--perturbation={args.perturbation!r}, --level={args.level!r})")
+    lam = fixed_params(vars(args))
+    fixed = ("manual_mpc", "dist_mpc", "rule_mpc")
+    if lam and any(c not in fixed for c in args.controllers):
+        raise SystemExit(f"evaluate.py: --w-p/--w-u/--d-safe ({lam}) apply to {list(fixed)} only; "
+                         f"got --controllers {args.controllers}")
+    if args.label and not lam:
+        raise SystemExit(f"evaluate.py: --label={args.label!r} needs --w-p, --w-u or --d-safe")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
     from srl_mpc_tensordict.evaluation.tables import read_csv, results_markdown, write_csv
@@ -121,6 +151,8 @@ def main(argv=None):
                                            and float(r.get("level")) == args.level)))
                 if same:
                     done[(r["controller"], r["robots"])] = r
+            done = {(name, n): done[(label(vars(args), name), n)] for name, n in cells
+                    if (label(vars(args), name), n) in done}
             kept = [c for c in cells if c in done]
             print(f"--resume: keeping {len(kept)} cells from {out / 'results.csv'}: {kept}")
         todo = [c for c in cells if c not in done]

@@ -32,3 +32,24 @@ def test_resume_keeps_finished_cells_and_runs_the_rest(tmp_path):
     rows = main(["--controllers", "orca", "--robots", "3", "--out", str(resumed), "--resume",
                  "--episodes", "2"] + BASE[2:])
     assert rows[0]["episodes"] == 2
+
+
+def test_fixed_lambda_flags_match_a_direct_evaluate_call(tmp_path):
+    import pytest
+
+    from srl_mpc_tensordict.evaluation import evaluate
+
+    rows = main(["--controllers", "manual_mpc", "--robots", "3", "--w-p", "1.0", "--d-safe", "0.3",
+                 "--out", str(tmp_path)] + BASE)
+    direct = evaluate("manual_mpc", n_robots=3, episodes=1, seed=100, progress=False, w_p=1.0,
+                      d_safe=0.3).summary
+    default = evaluate("manual_mpc", n_robots=3, episodes=1, seed=100, progress=False).summary
+    assert rows[0]["controller"] == "manual_mpc[w_p=1,d_safe=0.3]"
+    assert rows[0]["path_mean"] == pytest.approx(direct["path_mean"])
+    assert direct["path_mean"] != pytest.approx(default["path_mean"])  # the flags did something
+    # --resume finds the labelled cell again.
+    again = main(["--controllers", "manual_mpc", "--robots", "3", "--w-p", "1.0", "--d-safe", "0.3",
+                  "--out", str(tmp_path), "--resume"] + BASE)
+    assert again[0]["path_mean"] == pytest.approx(rows[0]["path_mean"], abs=1e-3)  # from the CSV
+    with pytest.raises(SystemExit, match="apply to"):
+        main(["--controllers", "orca", "--w-u", "5", "--out", str(tmp_path)] + BASE)
