@@ -276,3 +276,18 @@ def test_lambda_space_and_train_config_reject_bad_values():
     cfg = TrainConfig(lambda0_w_p=0.01, lambda0_w_u=10.0, reward_progress=1.5)
     assert cfg.param_space().initial == (0.01, 10.0, 0.2)
     assert cfg.reward_config().progress == 1.5
+
+
+def test_frozen_lambda_component_stays_at_lambda0():
+    from srl_mpc_tensordict.modules.params import ParameterUpdate
+
+    cfg = TrainConfig(lambda0_w_p=0.01, lambda0_w_u=10.0, lambda_frozen="w_u")
+    space = cfg.param_space()
+    assert (space.low[1], space.high[1]) == (10.0, 10.0)
+    assert (space.low[0], space.high[2]) == (0.01, 1.0)  # the others keep SPEC §5's box
+    td = TensorDict({K.MPC_PARAMS: torch.tensor([[0.01, 10.0, 0.2]]),
+                     K.DELTA_PARAMS: torch.tensor([[0.5, -0.5, 0.1]])}, [1])
+    lam = ParameterUpdate(space)(td)[K.MPC_PARAMS][0]
+    assert torch.allclose(lam, torch.tensor([0.51, 10.0, 0.3]))
+    with pytest.raises(ValueError, match="lambda_frozen='w_v' names"):
+        TrainConfig(lambda_frozen="w_v")

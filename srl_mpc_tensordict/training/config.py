@@ -43,6 +43,9 @@ class TrainConfig:
             Stored in the exported policy, so evaluation starts robots from the same λ.
         reward_progress: reward per metre of progress towards the goal (0 = the paper's reward;
             see ``RewardConfig.progress``).
+        lambda_frozen: comma-separated λ components held at their λ₀ (``"w_u"``, ``"w_p,w_u"``;
+            empty = all three adapted, the paper). A frozen component's Λ is the single point λ₀,
+            stored with the exported policy, so evaluation holds it too.
         reward_barrier: distance the safety log-barrier measures against, ``"own"`` d_safe (the
             paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
         reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
@@ -83,6 +86,7 @@ class TrainConfig:
     lambda0_w_u: float = 1.0
     lambda0_d_safe: float = 0.2
     reward_progress: float = 0.0
+    lambda_frozen: str = ""
     reward_barrier: str = "own"
     reward_timeout: float = 0.0
     init_log_scale: float = -1.0
@@ -119,7 +123,17 @@ class TrainConfig:
         """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
         from ..config import ParamSpace
 
-        return ParamSpace(initial=(self.lambda0_w_p, self.lambda0_w_u, self.lambda0_d_safe))
+        names = ("w_p", "w_u", "d_safe")
+        frozen = [x.strip() for x in self.lambda_frozen.split(",") if x.strip()]
+        unknown = sorted(set(frozen) - set(names))
+        if unknown:
+            raise ValueError(f"lambda_frozen={self.lambda_frozen!r} names {unknown}; allowed: "
+                             f"comma-separated {list(names)}")
+        initial = (self.lambda0_w_p, self.lambda0_w_u, self.lambda0_d_safe)
+        base = ParamSpace(initial=initial)
+        low = tuple(x if n in frozen else lo for n, x, lo in zip(names, initial, base.low))
+        high = tuple(x if n in frozen else hi for n, x, hi in zip(names, initial, base.high))
+        return ParamSpace(initial=initial, low=low, high=high)
 
     def reward_config(self):
         from ..config import RewardConfig
