@@ -1,12 +1,14 @@
-# Stage 2 of the shipped policy: lets it use d_safe (python lightning_jobs/train.py --config this-file).
-# Same as configs/srl_mpc_manual_init.yaml, plus:
-#   init_from       start from the stage-1 policy (trained with srl_mpc_manual_init.yaml, kept in results/).
+# Stage 2 of the shipped policy: lets it use d_safe.
+#   python lightning_jobs/train.py --config configs/srl_mpc_dsafe.yaml
+# Same as configs/srl_mpc_manual_init.yaml (but val_every 150, own out_dir/run_name), plus:
+#   init_from       start from the stage-1 policy (srl_mpc_manual_init.yaml, kept in results/).
 #   reward_barrier  "fixed": the safety log-barrier measures against 0.2 m, not the robot's own
 #                   d_safe. With the paper's "own" barrier a larger d_safe is penalised by itself,
-#                   and the first policy never left d_safe = 0.2 m, although a constant 0.3 m removes
-#                   the collisions at N = 20/25 (and adds stalls): d_safe is a real trade-off.
-#   reward_timeout  -20 when a training robot times out, so the stalls a large d_safe causes cost
-#                   something inside the discount horizon.
+#                   and the first policy never left d_safe = 0.2 m, although a constant 0.3 m
+#                   removes the collisions at N = 20/25 (and adds stalls): a real trade-off.
+#   reward_timeout  -20 when a training robot times out, so the stalls a large d_safe causes are
+#                   not free truncations (the remaining time is not observed, so GAE credits
+#                   this mostly to the last steps before the limit).
 init_from: results/srl_mpc/stage1/policy.pt
 lambda0_w_p: 0.01
 lambda0_w_u: 10.0

@@ -50,8 +50,9 @@ def parse_args(argv=None):
         p.add_argument(flag, type=float, default=None,
                        help=f"fixed {what} for manual_mpc / dist_mpc (rule_mpc: its base setting)")
     p.add_argument("--label", default=None,
-                   help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. "
-                        "'_wp1' writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc[w_p=1])")
+                   help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. '_wp1' "
+                        "writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc_wp1); "
+                        "--resume matches cells by this name, so keep one label per λ")
     p.add_argument("--out", default="outputs/eval", help="output directory")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
@@ -75,7 +76,8 @@ def label(args: dict, name: str) -> str:
         return name
     if args.get("label"):
         return name + args["label"]
-    return name + "[" + ",".join(f"{k}={v:g}" for k, v in lam.items()) + "]"
+    # MLflow metric names and file names allow letters, digits, "_", "-", "." and "/" only.
+    return name + "".join(f"_{k.replace('_', '')}{v:g}" for k, v in lam.items())
 
 
 def run_cell(args: dict, name: str, n: int):
@@ -99,7 +101,7 @@ def run_cell(args: dict, name: str, n: int):
                    perturbation=args["perturbation"], level=args["level"],
                    record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
     s = res.summary
-    s["controller"] = label(args, name)
+    name = s["controller"] = label(args, name)
     s["wall_s"] = round(time.time() - t0, 1)
     print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
           f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
@@ -175,7 +177,7 @@ def main(argv=None):
             if run is not None:
                 import mlflow
 
-                mlflow.log_metrics({f"{name}.N{n}.{k}": float(v) for k, v in s.items()
+                mlflow.log_metrics({f"{s['controller']}.N{n}.{k}": float(v) for k, v in s.items()
                                     if isinstance(v, (int, float))})
                 for g in gifs:
                     mlflow.log_artifact(str(g), "gifs")

@@ -218,7 +218,8 @@ class RewardConfig:
     collisions and stalls it causes or prevents).
 
     ``timeout`` is ours (0 = the paper's reward): a one-off penalty when a training robot hits its
-    per-robot step limit (timeouts are otherwise free truncations).
+    per-robot step limit (timeouts are otherwise free truncations). The remaining time is not
+    observed, so GAE credits the penalty mostly to the last steps before the limit.
     """
 
     arrival: float = 40.0

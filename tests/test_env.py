@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import shapely
 import torch
-from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from srl_mpc_tensordict import keys as K
@@ -279,14 +278,18 @@ def test_timeout_penalty_only_in_training_and_only_once():
         env = make_env("custom", robots=robots, mode=mode, world=WorldConfig(max_steps=3),
                        reward=RewardConfig(timeout=7.0))
         td = env.reset()
-        rewards = []
-        for _ in range(3):
+        rewards, truncated = [], []
+        for _ in range(3 if mode == "evaluation" else 4):
             td.set(K.ACTION, torch.zeros(1, 1, 2))
-            td = env.step(td)
+            td, td_next = env.step_and_maybe_reset(td)
             rewards.append(td["next", K.REWARD][0, 0, 0].item())
-            td = step_mdp(td)
+            truncated.append(bool(td["next", K.TRUNCATED].all()) if mode == "training" else None)
+            td = td_next
         assert rewards[:2] == pytest.approx([-0.05, -0.05])
         assert rewards[2] == pytest.approx(expected)
+        if mode == "training":
+            assert truncated[:3] == [False, False, True]
+            assert rewards[3] == pytest.approx(-0.05)  # the respawned robot starts a new count
 
 
 def test_bad_reward_config_is_rejected():

@@ -34,22 +34,35 @@ def test_resume_keeps_finished_cells_and_runs_the_rest(tmp_path):
     assert rows[0]["episodes"] == 2
 
 
+def _mark(path, value):
+    """Overwrite path_mean of the only row of OUT/results.csv: a resumed run must keep it."""
+    head, row = (path / "results.csv").read_text().splitlines()[:2]
+    cells = row.split(",")
+    cells[head.split(",").index("path_mean")] = value
+    (path / "results.csv").write_text("\n".join([head, ",".join(cells)]) + "\n")
+
+
 def test_fixed_lambda_flags_match_a_direct_evaluate_call(tmp_path):
     import pytest
 
     from srl_mpc_tensordict.evaluation import evaluate
 
-    rows = main(["--controllers", "manual_mpc", "--robots", "3", "--w-p", "1.0", "--d-safe", "0.3",
-                 "--out", str(tmp_path)] + BASE)
+    lam = ["--controllers", "manual_mpc", "--robots", "3", "--w-p", "1.0", "--d-safe", "0.3"]
     direct = evaluate("manual_mpc", n_robots=3, episodes=1, seed=100, progress=False, w_p=1.0,
                       d_safe=0.3).summary
-    default = evaluate("manual_mpc", n_robots=3, episodes=1, seed=100, progress=False).summary
-    assert rows[0]["controller"] == "manual_mpc[w_p=1,d_safe=0.3]"
+    # A plain manual_mpc cell already in the CSV is not the labelled cell: --resume must run it.
+    plain = main(["--controllers", "manual_mpc", "--robots", "3", "--out", str(tmp_path)] + BASE)
+    assert direct["path_mean"] != pytest.approx(plain[0]["path_mean"])  # the flags do something
+    _mark(tmp_path, "123.0")
+    # Logged to a real MLflow store: the label must be a valid metric name.
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    rows = main(lam + ["--out", str(tmp_path), "--resume", "--tracking-uri", uri]
+                + [a for a in BASE if a != "--no-mlflow"])
+    assert rows[0]["controller"] == "manual_mpc_wp1_dsafe0.3"
     assert rows[0]["path_mean"] == pytest.approx(direct["path_mean"])
-    assert direct["path_mean"] != pytest.approx(default["path_mean"])  # the flags did something
-    # --resume finds the labelled cell again.
-    again = main(["--controllers", "manual_mpc", "--robots", "3", "--w-p", "1.0", "--d-safe", "0.3",
-                  "--out", str(tmp_path), "--resume"] + BASE)
-    assert again[0]["path_mean"] == pytest.approx(rows[0]["path_mean"], abs=1e-3)  # from the CSV
+    # The labelled cell is found again by --resume (and kept as it is on disk).
+    _mark(tmp_path, "456.0")
+    again = main(lam + ["--out", str(tmp_path), "--resume"] + BASE)
+    assert again[0]["path_mean"] == 456.0
     with pytest.raises(SystemExit, match="apply to"):
         main(["--controllers", "orca", "--w-u", "5", "--out", str(tmp_path)] + BASE)

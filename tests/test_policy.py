@@ -229,10 +229,11 @@ def test_shipped_policy_loads_by_default_and_drives():
 def test_untrained_policy_from_manual_initial_lambda_is_manual_mpc():
     """Δλ = 0 at the mode of a fresh actor, so starting from manual_mpc's λ reproduces manual_mpc
     action for action (oracle: the fixed-parameter controller)."""
+    from torchrl.envs.utils import step_mdp
+
     from srl_mpc_tensordict.config import MANUAL_INITIAL, Formulation
     from srl_mpc_tensordict.modules.registry import make_controller
     from srl_mpc_tensordict.policy import deployed_controller
-    from torchrl.envs.utils import step_mdp
 
     torch.manual_seed(3)
     space = ParamSpace(initial=MANUAL_INITIAL)

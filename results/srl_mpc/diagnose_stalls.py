@@ -38,6 +38,7 @@ def main(argv=None):
     from srl_mpc_tensordict.geometry import to_world
     from srl_mpc_tensordict.modules.registry import make_controller
 
+    # A diagnostic: it reads the env's per-robot state (private attributes) after each chunk.
     kw = {"checkpoint": args.checkpoint} if args.checkpoint else {}
     ctrl = make_controller(args.controller, **kw)
     n = args.robots
@@ -54,9 +55,10 @@ def main(argv=None):
             polys = [shapely.Polygon(v) for v in world[w]]
             goal = base._goal[w].numpy()
             for i in np.nonzero(~arrived & ~collided)[0]:
-                others = [j for j in range(n) if j != i]
-                near = lambda mask, geom: min([geom.distance(polys[j]) for j in others if mask[j]]  # noqa: E731
-                                              or [9.0])
+                def near(mask, geom, i=i, polys=polys):
+                    return min([geom.distance(polys[j]) for j in range(n) if j != i and mask[j]]
+                               or [9.0])
+
                 print(rec["episode"], i, *(f"{x:.2f}" for x in (
                     float(np.linalg.norm(base._state[w, i, :2].numpy() - goal[i])),
                     float(base._params[w, i, 2]), float(base._params[w, i, 1]),

@@ -45,8 +45,9 @@ class TrainConfig:
             see ``RewardConfig.progress``).
         lambda_frozen: comma-separated λ components held at their λ₀ (``"w_u"``, ``"w_p,w_u"``;
             empty = all three adapted, the paper). A frozen component's Λ is the single point λ₀,
-            stored with the exported policy, so evaluation holds it too.
-        reward_barrier: distance the safety log-barrier measures against, ``"own"`` d_safe (the
+            stored with the exported policy, so evaluation holds it too. The actor still samples
+            that Δλ component: it has no effect, but enters the log-prob and the entropy bonus.
+        reward_barrier: what the safety log-barrier measures against: ``"own"`` d_safe (the
             paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
         reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
         init_log_scale: initial log-scale of the pre-tanh Δλ Gaussian of fresh networks (−1).
@@ -110,14 +111,17 @@ class TrainConfig:
         if not -5.0 <= self.init_log_scale <= 0.0:
             raise ValueError(f"TrainConfig: init_log_scale={self.init_log_scale} must be in "
                              "[-5, 0] (the actor's log-scale clamp)")
+        if not isinstance(self.lambda_frozen, str):
+            raise TypeError(f"TrainConfig: lambda_frozen={self.lambda_frozen!r} must be a "
+                             "comma-separated string, e.g. 'w_u' or 'w_p,w_u'")
         try:
             self.param_space()
         except ValueError as err:
-            raise ValueError(f"TrainConfig: lambda0 {err}") from None
+            raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen: {err}") from None
         try:
             self.reward_config()
         except ValueError as err:
-            raise ValueError(f"TrainConfig: reward {err}") from None
+            raise ValueError(f"TrainConfig: reward_* (RewardConfig field names): {err}") from None
 
     def param_space(self):
         """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
