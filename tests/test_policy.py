@@ -270,7 +270,7 @@ def test_initial_lambda_travels_with_the_checkpoint(tmp_path):
 def test_lambda_space_and_train_config_reject_bad_values():
     with pytest.raises(ValueError, match=r"initial w_u=20.0 is outside"):
         ParamSpace(initial=(0.5, 20.0, 0.2))
-    with pytest.raises(ValueError, match=r"lambda0 .*d_safe=0.1 is outside"):
+    with pytest.raises(ValueError, match=r"lambda0_\* .*d_safe=0.1 is outside"):
         TrainConfig(lambda0_d_safe=0.1)
     with pytest.raises(ValueError, match="init_log_scale=1.0"):
         TrainConfig(init_log_scale=1.0)
