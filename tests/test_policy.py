@@ -292,3 +292,20 @@ def test_frozen_lambda_component_stays_at_lambda0():
     assert torch.allclose(lam, torch.tensor([0.51, 10.0, 0.3]))
     with pytest.raises(ValueError, match="lambda_frozen='w_v' names"):
         TrainConfig(lambda_frozen="w_v")
+
+
+def test_frozen_lambda_space_survives_save_and_load(tmp_path):
+    from srl_mpc_tensordict.config import Formulation, RobotLimits
+
+    space = TrainConfig(lambda0_w_p=0.01, lambda0_w_u=10.0, lambda_frozen="w_u").param_space()
+    path = save_policy_checkpoint(tmp_path / "p.pt", PolicyNetworks(), Formulation(), RobotLimits(),
+                                  space)
+    ctrl = load_srl_mpc(path)
+    assert ctrl.params == space
+    env = make_env("random_polygon", n_robots=3, num_envs=1, seed=2, **ctrl.env_kwargs())
+    td = env.reset()
+    td.set(K.MPC_PARAMS, torch.tensor([[[0.5, 2.0, 0.4]] * 3]))  # w_u outside the one-point Λ
+    td.set(K.ACTION, torch.zeros(1, 3, 2))
+    env.step(td)
+    assert torch.allclose(env.base_env._params[0, :, 1], torch.full((3,), 10.0, dtype=torch.float64))
+    assert torch.allclose(env.base_env._params[0, :, 0], torch.full((3,), 0.5, dtype=torch.float64))
