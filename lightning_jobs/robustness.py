@@ -54,6 +54,10 @@ def parse_args(argv=None):
     p.add_argument("--num-envs", type=int, default=16, help="worlds simulated in parallel per cell")
     p.add_argument("--max-steps", type=int, default=None,
                    help="episode step limit override (smoke tests only; default: the world's 500)")
+    p.add_argument("--compensate-delay", action="store_true",
+                   help="action delay: the MPC plans from the state its queued commands lead to "
+                        "(DelayCompensatedMPC; ours, not the paper's protocol; rows are named "
+                        "<controller>_comp)")
     p.add_argument("--check", action="store_true",
                    help="exit 3 if a cell's success %% is below its threshold")
     p.add_argument("--thresholds", default=str(DEFAULT_THRESHOLDS), help="threshold YAML file")
@@ -119,7 +123,8 @@ def run_cell(cfg: dict, kind: str, level) -> dict:
         res = evaluate(_CONTROLLERS[cfg["controller"]], scenario=cfg["scenario"], n_robots=cfg["robots"],
                        episodes=cfg["episodes"], seed=cfg["seed"],
                        num_envs=min(cfg["num_envs"], cfg["episodes"]), perturbation=kind,
-                       level=level, progress=False, env_kwargs=env_kwargs)
+                       level=level, progress=False, env_kwargs=env_kwargs,
+                       compensate_delay=cfg.get("compensate_delay", False))
     return {**res.summary, "wall_s": time.perf_counter() - t0}
 
 
@@ -275,7 +280,8 @@ def main(argv=None) -> int:
     todo = cells(args.perturbations)
     workers = min(args.workers, len(todo))
     cfg = {k: getattr(args, k) for k in ("controller", "scenario", "robots", "episodes", "seed",
-                                         "num_envs", "max_steps", "threads", "checkpoint")}
+                                         "num_envs", "max_steps", "threads", "checkpoint",
+                                         "compensate_delay")}
     print(f"robustness: {args.controller}, N = {args.robots}, {len(todo)} cells × {args.episodes} "
           f"episodes, {workers} worker(s) × {args.threads} thread(s) -> {out}", flush=True)
     run = None

@@ -306,3 +306,40 @@ def test_noise_perturbs_orca():
     out = _rollout("noise", 0.1, controller="orca", steps=10, n=6)
     assert torch.equal(out[K.STATE][:, 0], ref[K.STATE][:, 0])
     assert not torch.equal(out[K.ACTION], ref[K.ACTION])
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_delay_compensation_predicts_the_state_the_env_reaches(k):
+    """Oracle: the simulator. The state the compensated MPC plans from at step t is where the env
+    puts the robot at step t + K, after applying the K queued commands."""
+    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+
+    robots = [{"start": [1, 5, 0.3], "goal": [9, 5], "footprint": SQ},
+              {"start": [5, 1, 1.5], "goal": [5, 9], "footprint": SQ}]
+    ctrl, transforms = make_perturbation("action_delay", k, make_controller("manual_mpc"),
+                                         compensate=True)
+    wrapper = [m for m in ctrl.module if isinstance(m, DelayCompensatedMPC)]
+    assert len(wrapper) == 1
+    env = make_env("custom", robots=robots, transforms=transforms)
+    td = env.reset()
+    ctrl.reset()
+    predictions, states = [], [td[K.STATE][0].double().clone()]
+    for _ in range(12):
+        td = ctrl(td)
+        predictions.append(wrapper[0].last_prediction[0].double().clone())
+        td = step_mdp(env.step(td))
+        states.append(td[K.STATE][0].double().clone())
+    for t in range(len(predictions) - k):
+        assert torch.allclose(predictions[t], states[t + k], atol=1e-5), t
+    assert not torch.allclose(states[k + 4], states[4], atol=1e-3)  # the robots do move
+
+
+def test_delay_compensation_changes_the_plan_and_refuses_baselines():
+    from srl_mpc_tensordict.envs.perturbations import make_perturbation
+
+    plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
+    comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
+    assert plain.module[-1].__class__ is SRLMPCModule
+    assert comp.module[-1].__class__ is not SRLMPCModule
+    with pytest.raises(ValueError, match="compensate=True needs a controller with an MPC stage"):
+        make_perturbation("action_delay", 1, make_controller("orca"), compensate=True)

@@ -309,6 +309,77 @@ class DelayedParamsMPC(TensorDictModuleBase):
         return tensordict
 
 
+class DelayCompensatedMPC(TensorDictModuleBase):
+    """Action-delay compensation (ours, not in the paper): plan from where the robot will be.
+
+    With an action delay of K steps (:class:`ActionDelay`), the control the MPC outputs now is
+    applied K steps later, after the K commands already queued. This wrapper keeps the same FIFO
+    of its own last K commands, ``(K, *batch, 2)``, rolls each robot's state forward through them
+    with the env's clamps (bounds, per-step increments, unicycle step), and runs the MPC from that
+    predicted state, with the last queued command as its last control. The nominal trajectory,
+    the GSFs and the reference stay as the env computed them for the current time: the barrier's
+    linearisation point p̄ must match the GSFs' (so the plan is compared with the neighbours'
+    predictions K steps too early, a first-order approximation). The caller's tensordict gets
+    its state and velocity entries back after the call; the prediction of the last call is kept in ``last_prediction`` ``(*batch, 3)``.
+    :meth:`reset` clears the FIFO (zeros: a robot stands still for its first K steps, as in
+    :class:`ActionDelay`). K = 0 runs ``mpc`` unchanged.
+
+    Args:
+        mpc: the MPC module (reads state, velocity and nominal; writes ``("agents","action")``).
+        steps: K ≥ 0, the delay of the env's :class:`ActionDelay`.
+        limits: the robots' limits (default: ``mpc.limits``).
+    """
+
+    def __init__(self, mpc: TensorDictModuleBase, steps: int, limits=None):
+        super().__init__()
+        self.mpc = mpc
+        self.steps = int(steps)
+        self.limits = limits if limits is not None else mpc.limits
+        self.in_keys = list(mpc.in_keys)
+        self.out_keys = list(mpc.out_keys)
+        self._queue: torch.Tensor | None = None
+        self.last_prediction: torch.Tensor | None = None
+
+    def reset(self):
+        self._queue = None
+        if hasattr(self.mpc, "reset"):
+            self.mpc.reset()
+
+    def _clamp(self, u: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+        """The env's clamps on a command (``PolygonCrowdEnv._step``): bounds, then increments."""
+        lim = self.limits
+        v = u[..., 0].clamp(lim.v_min_mps, lim.v_max_mps)
+        w = u[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)
+        v = torch.minimum(torch.maximum(v, vel[..., 0] - lim.dv_max_mps), vel[..., 0] + lim.dv_max_mps)
+        w = torch.minimum(torch.maximum(w, vel[..., 1] - lim.dw_max_radps),
+                          vel[..., 1] + lim.dw_max_radps)
+        return torch.stack((v, w), -1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.steps == 0:
+            return self.mpc(tensordict)
+        from ..modules.mpc import unicycle_step
+
+        state, vel = tensordict.get(K.STATE), tensordict.get(K.VELOCITY)
+        if self._queue is None or self._queue.shape[1:] != vel.shape:
+            self._queue = torch.zeros(self.steps, *vel.shape, dtype=vel.dtype, device=vel.device)
+        active = tensordict.get(K.ACTIVE, None)
+        active = torch.ones_like(vel[..., :1], dtype=torch.bool) if active is None else active
+        s, u = state, vel
+        for queued in self._queue.to(vel.dtype):  # oldest first, as the env applies them
+            u = torch.where(active, self._clamp(queued, u), torch.zeros_like(u))
+            s = unicycle_step(s, u, self.limits.dt_s)
+        tensordict.set(K.STATE, s.to(state.dtype))
+        tensordict.set(K.VELOCITY, u.to(vel.dtype))
+        tensordict = self.mpc(tensordict)
+        self.last_prediction = s.detach()
+        action = tensordict.get(K.ACTION)
+        self._queue = torch.cat([self._queue[1:], action.detach().to(self._queue.dtype)[None]])
+        tensordict.set(K.STATE, state)
+        tensordict.set(K.VELOCITY, vel)
+        return tensordict
+
+
 def _keys(module, attr) -> set:
     return {(k,) if isinstance(k, str) else tuple(k) for k in getattr(module, attr, [])}
 
@@ -360,7 +431,7 @@ def _check_level(name: str, level) -> float | int:
     return int(level)
 
 
-def make_perturbation(name: str, level, controller, seed: int = 0):
+def make_perturbation(name: str, level, controller, seed: int = 0, compensate: bool = False):
     """One robustness perturbation of SPEC §7, for ``evaluate`` / the robustness sweep.
 
     Args:
@@ -368,6 +439,8 @@ def make_perturbation(name: str, level, controller, seed: int = 0):
         level: σ ≥ 0 or integer K ≥ 0; 0 gives exactly the unperturbed run.
         controller: the controller (a tensordict module writing ``("agents","action")``).
         seed: seed of the perturbation's random draws (noise).
+        compensate: ``"action_delay"`` only: wrap the MPC stage in :class:`DelayCompensatedMPC`
+            (ours; False = the paper's protocol, the MPC ignores the delay).
 
     Returns:
         ``(controller, transforms)``: the controller to run (a copy with its MPC stage wrapped for
@@ -388,6 +461,13 @@ def make_perturbation(name: str, level, controller, seed: int = 0):
                                          lambda m: NoisyNeighbourStates(m, level, seed))
         return controller, [PerceptionNoise(level, seed)]
     if name == "action_delay":
+        if compensate and level > 0:
+            controller, count = _wrap_stages(controller, _is_mpc_stage,
+                                             lambda m: DelayCompensatedMPC(m, level))
+            if not count:
+                label = getattr(controller, "name", type(controller).__name__)
+                raise ValueError(f"compensate=True needs a controller with an MPC stage; "
+                                 f"controller={label!r} has none")
         return controller, [ActionDelay(level)]
     wrapped, count = _wrap_stages(controller, _is_mpc_stage, lambda m: DelayedParamsMPC(m, level))
     if not count:
@@ -398,5 +478,5 @@ def make_perturbation(name: str, level, controller, seed: int = 0):
     return wrapped, []
 
 
-__all__ = ["PERTURBATIONS", "SWEEP_LEVELS", "ActionDelay", "DelayedParamsMPC",
+__all__ = ["PERTURBATIONS", "SWEEP_LEVELS", "ActionDelay", "DelayCompensatedMPC", "DelayedParamsMPC",
            "NeighbourPositionNoise", "NoisyNeighbourStates", "PerceptionNoise", "make_perturbation"]

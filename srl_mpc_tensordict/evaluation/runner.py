@@ -133,6 +133,7 @@ def evaluate(
     record: list[int] | None = None,
     progress: bool = True,
     env_kwargs: dict | None = None,
+    compensate_delay: bool = False,
     **controller_overrides,
 ) -> EvalResult:
     """Evaluate a controller on ``episodes`` worlds of a scenario (SPEC §2 protocol).
@@ -150,6 +151,8 @@ def evaluate(
         record: episode indices whose frames are kept (for GIFs).
         progress: show a tqdm bar.
         env_kwargs: extra ``make_env`` keywords.
+        compensate_delay: with ``perturbation="action_delay"``, plan from the state the queued
+            commands lead to (:class:`~srl_mpc_tensordict.envs.perturbations.DelayCompensatedMPC`).
         **controller_overrides: passed to ``make_controller``.
     """
     from ..envs import make_env
@@ -175,7 +178,8 @@ def evaluate(
     if perturbation is not None:
         from ..envs.perturbations import make_perturbation
 
-        controller, transforms = make_perturbation(perturbation, level, controller, seed=seed)
+        controller, transforms = make_perturbation(perturbation, level, controller, seed=seed,
+                                                   compensate=compensate_delay)
     env = make_env(scenario, n_robots=n_robots, num_envs=num_envs, seed=seed,
                    transforms=transforms, **kwargs)
     bar = None
@@ -189,6 +193,8 @@ def evaluate(
     finally:
         if bar is not None:
             bar.close()
+    if compensate_delay and perturbation == "action_delay":
+        name = f"{name}_comp"  # a different controller: never mixed up with the paper's protocol
     summary = summarize(records, name, str(scenario), env.base_env.n_robots, seed, ctrl_ms)
     if perturbation is not None:
         summary.update(perturbation=perturbation, level=level)
