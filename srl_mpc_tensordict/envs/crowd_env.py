@@ -43,6 +43,28 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
+def apply_command_limits(u: torch.Tensor, last: torch.Tensor, active: torch.Tensor,
+                         limits: RobotLimits) -> torch.Tensor:
+    """The control a robot actually applies for a command: bounds, then per-step increments
+    relative to its last applied control, 0 for inactive robots.
+
+    Args:
+        u: (..., 2) commanded [v, ω] [m/s, rad/s]; last: (..., 2) last applied control;
+        active: (...) bool; limits: the robots' limits.
+
+    Returns:
+        (..., 2) the applied [v, ω].
+    """
+    v = u[..., 0].clamp(limits.v_min_mps, limits.v_max_mps)
+    w = u[..., 1].clamp(-limits.w_max_radps, limits.w_max_radps)
+    v = torch.minimum(torch.maximum(v, last[..., 0] - limits.dv_max_mps),
+                      last[..., 0] + limits.dv_max_mps)
+    w = torch.minimum(torch.maximum(w, last[..., 1] - limits.dw_max_radps),
+                      last[..., 1] + limits.dw_max_radps)
+    applied = torch.stack((v, w), -1)
+    return torch.where(active[..., None], applied, torch.zeros_like(applied))
+
+
 class PolygonCrowdEnv(EnvBase):
     """TorchRL env of polygon robots crossing a workspace (SPEC §2).
 
@@ -351,13 +373,7 @@ class PolygonCrowdEnv(EnvBase):
                     ok &= status.reshape(b, n) == 0
                 self._plan_u = torch.where(ok[..., None, None], torch.nan_to_num(plan), self._plan_u)
                 self._plan_valid = ok
-        u = torch.nan_to_num(action)
-        v = u[..., 0].clamp(lim.v_min_mps, lim.v_max_mps)
-        w = u[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)
-        v = torch.minimum(torch.maximum(v, self._vel[..., 0] - lim.dv_max_mps), self._vel[..., 0] + lim.dv_max_mps)
-        w = torch.minimum(torch.maximum(w, self._vel[..., 1] - lim.dw_max_radps), self._vel[..., 1] + lim.dw_max_radps)
-        v = torch.where(active, v, torch.zeros_like(v))
-        w = torch.where(active, w, torch.zeros_like(w))
+        v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
         th = self._state[..., 2]
         dt = lim.dt_s
         d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
@@ -389,10 +405,7 @@ class PolygonCrowdEnv(EnvBase):
         st["arrivals"] += new_arr.sum(1)
         st["collisions"] += new_col.sum(1)
 
-        if rc.barrier == "own":
-            d_safe = self._params[..., 2]
-        else:
-            d_safe = torch.full_like(self._params[..., 2], rc.d_safe_min_m)
+        d_safe = self._params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m
         d_near = nearest.clamp_max(1e6)
         ratio = torch.log(d_safe / d_near.clamp_min(rc.eps_d_m)) / math.log(rc.d_safe_max_m / rc.d_safe_min_m)
         l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
@@ -409,12 +422,10 @@ class PolygonCrowdEnv(EnvBase):
                 reward = reward - rc.timeout * timeout
             term = (new_arr | new_col)[..., None]
             trunc = (timeout | self._training_world_end()[:, None])[..., None] & ~term
-            out.set(K.REWARD, reward[..., None].float())
             out.set(K.TERMINATED, term)
             out.set(K.TRUNCATED, trunc)
             out.set(K.DONE, term | trunc)
         else:
-            out.set(K.REWARD, reward[..., None].float())
             fin = stopped[..., None]
             out.set(K.TERMINATED, fin.clone())
             out.set(K.TRUNCATED, torch.zeros_like(fin))
@@ -424,6 +435,7 @@ class PolygonCrowdEnv(EnvBase):
             out.set("terminated", finished)
             out.set("truncated", limit & ~finished)
             out.set("done", finished | limit)
+        out.set(K.REWARD, reward[..., None].float())  # after the training-only timeout penalty
         return out
 
     # ------------------------------------------------------------------ observations

@@ -35,6 +35,7 @@ from torchrl.envs import Transform
 
 from .. import keys as K
 from ..geometry.gsf import GSF, compute_gsf
+from .crowd_env import apply_command_limits
 
 PERTURBATIONS = ("noise", "action_delay", "param_delay")
 # Paper sweep levels (SPEC §7): σ [m] for noise, K [steps] for the delays.
@@ -315,12 +316,14 @@ class DelayCompensatedMPC(TensorDictModuleBase):
     With an action delay of K steps (:class:`ActionDelay`), the control the MPC outputs now is
     applied K steps later, after the K commands already queued. This wrapper keeps the same FIFO
     of its own last K commands, ``(K, *batch, 2)``, rolls each robot's state forward through them
-    with the env's clamps (bounds, per-step increments, unicycle step), and runs the MPC from that
-    predicted state, with the last queued command as its last control. The nominal trajectory,
+    with the env's own clamps (:func:`~srl_mpc_tensordict.envs.crowd_env.apply_command_limits`)
+    and the unicycle step, and runs the MPC from that predicted state, with the last queued
+    command as its last control. The nominal trajectory,
     the GSFs and the reference stay as the env computed them for the current time: the barrier's
     linearisation point p̄ must match the GSFs' (so the plan is compared with the neighbours'
     predictions K steps too early, a first-order approximation). The caller's tensordict gets
-    its state and velocity entries back after the call; the prediction of the last call is kept in ``last_prediction`` ``(*batch, 3)``.
+    its state and velocity entries back after the call; the prediction of the last call is kept
+    in ``last_prediction`` ``(*batch, 3)``.
     :meth:`reset` clears the FIFO (zeros: a robot stands still for its first K steps, as in
     :class:`ActionDelay`). K = 0 runs ``mpc`` unchanged.
 
@@ -345,16 +348,6 @@ class DelayCompensatedMPC(TensorDictModuleBase):
         if hasattr(self.mpc, "reset"):
             self.mpc.reset()
 
-    def _clamp(self, u: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
-        """The env's clamps on a command (``PolygonCrowdEnv._step``): bounds, then increments."""
-        lim = self.limits
-        v = u[..., 0].clamp(lim.v_min_mps, lim.v_max_mps)
-        w = u[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)
-        v = torch.minimum(torch.maximum(v, vel[..., 0] - lim.dv_max_mps), vel[..., 0] + lim.dv_max_mps)
-        w = torch.minimum(torch.maximum(w, vel[..., 1] - lim.dw_max_radps),
-                          vel[..., 1] + lim.dw_max_radps)
-        return torch.stack((v, w), -1)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.steps == 0:
             return self.mpc(tensordict)
@@ -364,17 +357,17 @@ class DelayCompensatedMPC(TensorDictModuleBase):
         if self._queue is None or self._queue.shape[1:] != vel.shape:
             self._queue = torch.zeros(self.steps, *vel.shape, dtype=vel.dtype, device=vel.device)
         active = tensordict.get(K.ACTIVE, None)
-        active = torch.ones_like(vel[..., :1], dtype=torch.bool) if active is None else active
+        active = torch.ones_like(vel[..., 0], dtype=torch.bool) if active is None else active[..., 0]
         s, u = state, vel
-        for queued in self._queue.to(vel.dtype):  # oldest first, as the env applies them
-            u = torch.where(active, self._clamp(queued, u), torch.zeros_like(u))
+        for queued in self._queue:  # oldest first, as the env applies them
+            u = apply_command_limits(queued, u, active, self.limits)
             s = unicycle_step(s, u, self.limits.dt_s)
-        tensordict.set(K.STATE, s.to(state.dtype))
-        tensordict.set(K.VELOCITY, u.to(vel.dtype))
+        tensordict.set(K.STATE, s)
+        tensordict.set(K.VELOCITY, u)
         tensordict = self.mpc(tensordict)
         self.last_prediction = s.detach()
         action = tensordict.get(K.ACTION)
-        self._queue = torch.cat([self._queue[1:], action.detach().to(self._queue.dtype)[None]])
+        self._queue = torch.cat([self._queue[1:], action.detach().to(vel.dtype)[None]])
         tensordict.set(K.STATE, state)
         tensordict.set(K.VELOCITY, vel)
         return tensordict
