@@ -67,6 +67,16 @@ class Formulation:
             repeating its last control; last control where no plan exists yet).
         signed_overlap: for overlapping predicted sets report d̄ = Φ(μ̄) < 0 (signed penetration
             along the centre direction) instead of 0.
+        detour: re-aim the reference of a robot whose straight line to the goal passes parked
+            (or collided) robots or obstacle parts along a grid shortest path round them
+            (``envs/detour.py``; False = literal). With either reference a blocked robot's
+            reference points run from its position towards the aim point.
+        detour_margin_m: clearance the detour adds to the robot's circumscribed radius and its
+            d_safe [m].
+        detour_lookahead_m: farthest aim point along the detour path [m].
+        detour_goal_shift_m: with ``detour``, a goal closer to a stopped robot than the robot's
+            radius + d_safe + margin moves up to this far to where it is clearest, so that the
+            reference does not end where d_safe forbids (0 = off; below the 0.3 m arrival radius).
 
     MPC side (the QP ``SRLMPCModule`` solves):
         n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
@@ -91,6 +101,10 @@ class Formulation:
     ref_turn_cap: bool = False
     nominal: str = "last_control"
     signed_overlap: bool = False
+    detour: bool = True
+    detour_margin_m: float = 0.1
+    detour_lookahead_m: float = 3.0
+    detour_goal_shift_m: float = 0.0
     n_cbf: int = 3
     hocbf_horizon: int = 3
     gamma: float = 0.9
@@ -121,9 +135,12 @@ class Formulation:
                              "in [0, 1.5) rad")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
-        for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps"):
+        for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
+                     "detour_margin_m", "detour_goal_shift_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
+        if not self.detour_lookahead_m > 0:
+            raise ValueError(f"Formulation: detour_lookahead_m={self.detour_lookahead_m} must be > 0")
 
     @classmethod
     def literal(cls, **overrides) -> Formulation:
@@ -147,6 +164,10 @@ class Formulation:
             "ref_turn_cap": False,
             "nominal": "last_control",
             "signed_overlap": False,
+            "detour": False,
+            "detour_margin_m": 0.1,
+            "detour_lookahead_m": 3.0,
+            "detour_goal_shift_m": 0.0,
             "rho_obs": 100.0,
             "omega_weight_scale": 1.0,
             "increment_limits": True,

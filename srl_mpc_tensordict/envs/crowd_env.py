@@ -36,6 +36,7 @@ from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits
 from ..geometry.gsf import compute_gsf, nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
+from .detour import ParkedDetour
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
 
 
@@ -162,6 +163,14 @@ class PolygonCrowdEnv(EnvBase):
             "collisions": torch.zeros(b, dtype=torch.long),
             "timeouts": torch.zeros(b, dtype=torch.long),
         }
+        f = self.formulation
+        if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
+            raise ValueError(f"Formulation: detour_goal_shift_m={f.detour_goal_shift_m} must be < the "
+                             f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
+        self._detour = (ParkedDetour(b, n, extent_m=(-1.0, self.world.size_m + 1.0),
+                                     margin_m=f.detour_margin_m, lookahead_m=f.detour_lookahead_m,
+                                     goal_shift_m=f.detour_goal_shift_m)
+                        if f.detour else None)
         self._allow_done_after_reset = mode == "evaluation"
         self._make_spec()
 
@@ -246,6 +255,8 @@ class PolygonCrowdEnv(EnvBase):
         self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
         self._robot_steps[bi] = 0
         self._world_steps[bi] = 0
+        if self._detour is not None:
+            self._detour.reset([bi])
         for key, val in self.stats.items():
             val[bi] = -1 if key == "arrive_step" else 0
         self.stats["spawned"][bi] = n
@@ -291,6 +302,8 @@ class PolygonCrowdEnv(EnvBase):
             self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
             self._robot_steps[bi, i] = 0
             self.stats["spawned"][bi] += 1
+        if self._detour is not None:
+            self._detour.reset([bi])
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -482,6 +495,10 @@ class PolygonCrowdEnv(EnvBase):
         ``"goal"``: the same along the line from the current position to the goal (θ_ref = bearing).
         ``ref_taper_m`` scales v_ref linearly down to 0 within that distance of the goal. θ_ref is
         unwrapped to the robot's heading; v_ref,k is the reference's own advance over step k.
+        ``detour``: a robot whose line to the goal is blocked by stopped robots or obstacle parts
+        gets reference points from its position towards an aim point along a path round them
+        (``envs/detour.py``, either reference); the taper measures the straight distance to the
+        goal, or to the shifted goal of ``detour_goal_shift_m``.
 
         Returns:
             states ``(B, N, T, 3)`` and controls ``(B, N, T, 2)`` (float64).
@@ -502,6 +519,15 @@ class PolygonCrowdEnv(EnvBase):
             length = seg.norm(dim=-1)
             direction = seg / length.clamp_min(1e-9)[..., None]
             s0 = torch.zeros_like(length)
+        if self._detour is not None:
+            used, aim_dir, target = self._detour_direction()
+            if used.any():
+                # A blocked robot's reference starts at its position and heads for the aim point.
+                d_goal = (target - pos).norm(dim=-1)
+                origin = torch.where(used[..., None], pos, origin)
+                direction = torch.where(used[..., None], aim_dir, direction)
+                s0 = torch.where(used, torch.zeros_like(s0), s0)
+                length = torch.where(used, d_goal, length)
         remaining = (length - s0).clamp(min=0.0)
         v_ref = torch.full_like(length, lim.v_ref_mps)
         if f.ref_taper_m > 0:
@@ -527,6 +553,20 @@ class PolygonCrowdEnv(EnvBase):
         v_k = (s[..., 1:] - s[..., :-1]) / dt
         controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
         return states, controls
+
+    def _detour_direction(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N) bool robots that need a detour, (B, N, 2) unit directions to their aim points and
+        (B, N, 2) the (possibly shifted) goals their references end at."""
+        stopped = (self._arrived | self._collided)
+        pos = self._state[..., :2]
+        polys = polygons_from_vertices(to_world(self._foot, self._state).numpy())
+        aim, target, used = self._detour.aim(
+            pos.numpy(), self._goal.numpy(),
+            (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
+            (~stopped).numpy(), stopped.numpy(), polys, self._obstacle_geoms)
+        to_aim = torch.as_tensor(aim) - pos
+        return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
+                torch.as_tensor(target))
 
     def _moving_neighbor_ahead(self, gsf) -> torch.Tensor:
         """``(B, N)`` 1.0 where a moving robot neighbour (any neighbour, parked robots and obstacle

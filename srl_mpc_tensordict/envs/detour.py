@@ -1,0 +1,239 @@
+"""Guidance round stopped robots: a grid shortest path that re-aims the reference (ours).
+
+The paper's robots track a reference *path* (SPEC §4) but the paper does not say where that path
+comes from. With a straight path to the goal, the main cause of timeouts at N ≥ 20 is a robot
+that stops in front of parked robots lying across its line to the goal (measured with
+``results/srl_mpc/diagnose_stalls.py``): the MPC's 0.5 s horizon cannot see a way round them.
+Parked robots and obstacle parts never move, so a global planner over them is cheap and exact
+enough: ``Formulation.detour = True`` turns this on (off in the literal reading and by default).
+
+For each world, a clearance map (distance from every cell centre to the nearest stopped robot or
+obstacle part) is rebuilt when the set of stopped robots changes. A robot whose straight segment
+to its goal dips below ``radius + d_safe + margin`` of that set (its circumscribed radius, its
+current d_safe and ``detour_margin_m``; deeper than at either end, so robots that start or end
+next to a parked robot are not counted as blocked) gets a Dijkstra distance-to-goal field over the grid
+(8-connected; cells closer than that cost ``detour_penalty`` times more, so the
+field is finite everywhere and a robot already inside the margin leaves it the short way). Its
+reference is then aimed at the farthest point, up to ``detour_lookahead_m`` along the
+steepest-descent path, that it sees in a straight line without going deeper into the margin.
+Robots whose segment is free keep the plain goal reference, bit for bit.
+
+A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
+be out of reach for a robot that keeps its d_safe. With ``goal_shift_m`` > 0 such a goal moves,
+within that radius (below the 0.3 m arrival radius), to where the clearance is largest.
+
+scipy's csgraph Dijkstra and ndimage's Euclidean distance transform do the graph search and the
+clearance map; shapely rasterises the polygons. Everything is deterministic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+# 8-connected grid moves (the four forward ones; edges are added both ways).
+_MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
+_NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy])
+
+
+class ParkedDetour:
+    """Per-world grid planner round stopped robots and obstacle parts.
+
+    Args:
+        num_envs: B worlds; n_robots: N robots per world.
+        extent_m: (low, high) of the square grid [m] (robots outside are clamped onto it).
+        cell_m: grid resolution [m]; margin_m: clearance added to a robot's circumscribed radius
+            [m]; penalty: cost factor of cells inside that clearance; lookahead_m: how far along
+            the path the aim point may lie [m]; goal_shift_m: how far a goal that lies closer
+            than the needed clearance to the static set may move away from it [m] (0 = never;
+            keep it below the arrival radius so that the shifted goal still counts as arrived).
+    """
+
+    def __init__(self, num_envs: int, n_robots: int, extent_m: tuple[float, float] = (-1.0, 11.0),
+                 cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
+                 lookahead_m: float = 3.0, goal_shift_m: float = 0.0):
+        if not cell_m > 0:
+            raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
+        if not extent_m[1] - extent_m[0] > 2 * cell_m:
+            raise ValueError(f"ParkedDetour: extent_m={extent_m} must span more than two cells")
+        if margin_m < 0 or penalty < 1 or lookahead_m <= 0:
+            raise ValueError(f"ParkedDetour: margin_m={margin_m} must be >= 0, penalty={penalty} "
+                             f">= 1 and lookahead_m={lookahead_m} > 0")
+        self.b, self.n = num_envs, n_robots
+        self.lo, self.cell = float(extent_m[0]), float(cell_m)
+        self.size = int(round((extent_m[1] - extent_m[0]) / cell_m)) + 1
+        self.margin, self.penalty, self.lookahead = float(margin_m), float(penalty), float(lookahead_m)
+        self._near = max(1, int(round(0.5 / self.cell)))
+        if goal_shift_m < 0:
+            raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m} must be >= 0")
+        self.goal_shift_m = float(goal_shift_m)
+        axis = self.lo + self.cell * np.arange(self.size)
+        self._gx, self._gy = np.meshgrid(axis, axis, indexing="ij")
+        idx = np.arange(self.size * self.size).reshape(self.size, self.size)
+        src, dst, length = [], [], []
+        for dx, dy in _MOVES:
+            j0, j1 = max(0, -dy), self.size - max(0, dy)
+            src.append(idx[: self.size - dx, j0:j1].ravel())
+            dst.append(idx[dx:, j0 + dy:j1 + dy].ravel())
+            length.append(np.full(src[-1].size, np.hypot(dx, dy) * self.cell))
+        self._src, self._dst = np.concatenate(src), np.concatenate(dst)
+        self._len = np.concatenate(length)
+        self.reset()
+
+    def reset(self, worlds=None) -> None:
+        """Forget the maps of ``worlds`` (all by default), e.g. after a reset or respawn."""
+        worlds = range(self.b) if worlds is None else worlds
+        if not hasattr(self, "_key"):
+            self._key = [None] * self.b
+            self._clear = [None] * self.b
+            self._fields: dict = {}
+        for bi in worlds:
+            self._key[bi] = None
+            self._clear[bi] = None
+            for k in [k for k in self._fields if k[0] == bi]:
+                del self._fields[k]
+
+    # ------------------------------------------------------------------ maps
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        """(..., 2) [m] → (..., 2) int grid indices, clamped onto the grid."""
+        return np.clip(np.rint((xy - self.lo) / self.cell), 0, self.size - 1).astype(np.int64)
+
+    def _clearance(self, bi: int, stopped_polys, obstacle_polys) -> np.ndarray:
+        geoms = list(stopped_polys) + ([] if obstacle_polys is None else list(obstacle_polys))
+        if not geoms:
+            return np.full((self.size, self.size), np.inf)
+        occ = np.zeros((self.size, self.size), dtype=bool)
+        for g in geoms:
+            # Rasterise on the polygon's bounding box only.
+            x0, y0, x1, y1 = g.bounds
+            i0, j0 = self._cells(np.array([x0, y0]) - self.cell)
+            i1, j1 = self._cells(np.array([x1, y1]) + self.cell) + 1
+            occ[i0:i1, j0:j1] |= shapely.contains_xy(g, self._gx[i0:i1, j0:j1], self._gy[i0:i1, j0:j1])
+        # Distance from each free cell centre to the nearest occupied one, less half a cell for
+        # the polygon edge lying between centres (0 inside).
+        return np.maximum(ndimage.distance_transform_edt(~occ) * self.cell - 0.5 * self.cell, 0.0)
+
+    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float) -> np.ndarray:
+        key = (bi, i)
+        cached = self._fields.get(key)
+        tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
+        if cached is not None and cached[0] == tag:
+            return cached[1]
+        cost = np.where(self._clear[bi] < thr, self.penalty, 1.0).ravel()
+        w = self._len * 0.5 * (cost[self._src] + cost[self._dst])
+        m = self.size * self.size
+        graph = csr_matrix((np.r_[w, w], (np.r_[self._src, self._dst], np.r_[self._dst, self._src])),
+                           shape=(m, m))
+        gi, gj = self._cells(goal)
+        dist = dijkstra(graph, indices=gi * self.size + gj).reshape(self.size, self.size)
+        self._fields[key] = (tag, dist)
+        return dist
+
+    def _sample(self, clear: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        i, j = np.moveaxis(self._cells(xy), -1, 0)
+        return clear[i, j]
+
+    def _blocked(self, clear: np.ndarray, start: np.ndarray, ends: np.ndarray, thr: float) -> np.ndarray:
+        """(E,) whether the segments start → ends[e] dip below min(thr, clearance at either end)."""
+        length = np.linalg.norm(ends - start, axis=-1).max(initial=0.0)
+        steps = max(2, int(np.ceil(length / (0.5 * self.cell))) + 1)
+        t = np.linspace(0.0, 1.0, steps)
+        pts = start + t[None, :, None] * (ends - start)[:, None, :]  # (E, S, 2)
+        c = self._sample(clear, pts)
+        floor = np.minimum(thr, np.minimum(c[:, :1], c[:, -1:]))
+        # Half a cell of slack: the sampled clearance is a nearest-cell value.
+        return (c < floor - 0.5 * self.cell).any(-1)
+
+    # ------------------------------------------------------------------ aim points
+    def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
+            stopped: np.ndarray, stopped_polys, obstacle_polys=None) -> tuple[np.ndarray, np.ndarray]:
+        """Aim points for the reference.
+
+        Args:
+            pos, goal: (B, N, 2) positions and goals [m]; radius: (B, N) the clearance each robot
+            needs besides ``margin_m`` [m] (the env passes circumscribed radius + d_safe);
+            active: (B, N) bool robots that still drive; stopped: (B, N) bool arrived or collided
+            robots (the static set); stopped_polys: (B, N) shapely world polygons of the robots;
+            obstacle_polys: (B, M) shapely obstacle parts or None.
+
+        Returns:
+            aim (B, N, 2) [m] (the goal where no detour is needed), target (B, N, 2) the goal the
+            reference ends at (shifted away from the static set, see ``goal_shift_m``) and
+            used (B, N) bool where either differs from the plain goal reference.
+        """
+        aim, target = goal.copy(), goal.copy()
+        used = np.zeros(active.shape, dtype=bool)
+        for bi in range(self.b):
+            key = stopped[bi].tobytes()
+            if self._key[bi] != key:
+                self.reset([bi])
+                self._key[bi] = key
+                polys = [stopped_polys[bi][j] for j in np.nonzero(stopped[bi])[0]]
+                obst = None if obstacle_polys is None else obstacle_polys[bi]
+                self._clear[bi] = self._clearance(bi, polys, obst)
+            clear = self._clear[bi]
+            if not np.isfinite(clear).any():
+                continue
+            for i in np.nonzero(active[bi])[0]:
+                # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
+                thr = 0.5 * self.cell * np.ceil((float(radius[bi, i]) + self.margin) / (0.5 * self.cell))
+                p, g = pos[bi, i], goal[bi, i]
+                if self.goal_shift_m > 0:
+                    g = self._shift_goal(clear, g, thr)
+                    if (g != goal[bi, i]).any():
+                        target[bi, i] = g
+                        aim[bi, i] = g
+                        used[bi, i] = True
+                if not self._blocked(clear, p, g[None], thr)[0]:
+                    continue
+                aim[bi, i] = self._aim_one(self._field(bi, i, g, thr), clear, p, g, thr)
+                used[bi, i] = True
+        return aim, target, used
+
+    def _shift_goal(self, clear: np.ndarray, g: np.ndarray, thr: float) -> np.ndarray:
+        """A goal closer than ``thr`` to the static set moves, by at most ``goal_shift_m``, to
+        the cell of the largest clearance (capped at ``thr``; the nearest such cell to the goal)."""
+        gi, gj = self._cells(g)
+        if clear[gi, gj] >= thr:
+            return g
+        r = int(np.floor(self.goal_shift_m / self.cell))
+        di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+        cells = np.stack([gi + di.ravel(), gj + dj.ravel()], -1)
+        cells = cells[(cells >= 0).all(-1) & (cells < self.size).all(-1)]
+        pts = self.lo + self.cell * cells
+        off = np.linalg.norm(pts - g, axis=-1)
+        keep = off <= self.goal_shift_m
+        cells, pts, off = cells[keep], pts[keep], off[keep]
+        c = np.minimum(clear[cells[:, 0], cells[:, 1]], thr)
+        if c.max() <= clear[gi, gj]:
+            return g
+        best = np.nonzero(c >= c.max() - 1e-12)[0]
+        return pts[best[np.argmin(off[best])]]
+
+    def _aim_one(self, dist: np.ndarray, clear: np.ndarray, p: np.ndarray, g: np.ndarray,
+                 thr: float) -> np.ndarray:
+        cell = self._cells(p)
+        goal_cell = self._cells(g)
+        path = []
+        for _ in range(int(np.ceil(self.lookahead / self.cell))):
+            if (cell == goal_cell).all():
+                break
+            nb = np.clip(cell + _NEIGHBOURS, 0, self.size - 1)
+            k = int(np.argmin(dist[nb[:, 0], nb[:, 1]]))
+            if dist[nb[k, 0], nb[k, 1]] >= dist[cell[0], cell[1]]:
+                break
+            cell = nb[k]
+            path.append(cell)
+        if not path:
+            return g.copy()
+        pts = self.lo + self.cell * np.array(path, dtype=np.float64)
+        if (path[-1] == goal_cell).all():
+            pts[-1] = g
+        free = ~self._blocked(clear, p, pts, thr)
+        # The farthest path point in sight; none in sight (the robot is in a corner of the
+        # margin): half a metre along the path, which itself keeps out of the margin.
+        k = int(np.nonzero(free)[0].max()) if free.any() else min(len(pts), self._near) - 1
+        return pts[k]

@@ -1,0 +1,168 @@
+"""The parked-robot detour (``Formulation.detour``, ``envs/detour.py``) against shapely geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from srl_mpc_tensordict.config import Formulation
+from srl_mpc_tensordict.envs import make_env
+from srl_mpc_tensordict.envs.detour import ParkedDetour
+
+RADIUS, MARGIN = 0.3, 0.1
+
+
+def _boxes(centres, half=0.3):
+    return [shapely.box(x - half, y - half, x + half, y + half) for x, y in centres]
+
+
+def _follow(planner, polys, start, goal, steps=400, step_m=0.1):
+    """Move a point 0.1 m per step towards the planner's aim; returns the visited points."""
+    stopped = np.ones((1, len(polys) + 1), dtype=bool)
+    stopped[0, 0] = False
+    active = ~stopped
+    shapes = np.array([[shapely.Point(0, 0)] + polys], dtype=object)
+    p = np.array(start, dtype=float)
+    trail = [p.copy()]
+    g = np.array(goal, dtype=float)
+    for _ in range(steps):
+        pos = np.zeros((1, len(polys) + 1, 2))
+        pos[0, 0] = p
+        goals = pos.copy()
+        goals[0, 0] = g
+        aim, _, _ = planner.aim(pos, goals, np.full((1, len(polys) + 1), RADIUS), active, stopped,
+                             shapes)
+        d = aim[0, 0] - p
+        p = p + d / max(np.linalg.norm(d), 1e-9) * min(step_m, np.linalg.norm(d))
+        trail.append(p.copy())
+        if np.linalg.norm(p - g) < 0.05:
+            break
+    return np.array(trail)
+
+
+def _wall_world():
+    # A wall of five 0.6 m boxes across the line (2, 5) → (8, 5), gaps of 0.1 m (too narrow).
+    return _boxes([(5.0, y) for y in (3.6, 4.3, 5.0, 5.7, 6.4)])
+
+
+def test_free_line_keeps_the_goal():
+    planner = ParkedDetour(1, 2, margin_m=MARGIN)
+    polys = np.array([[shapely.Point(0, 0), _boxes([(5.0, 8.0)])[0]]], dtype=object)
+    pos = np.array([[[2.0, 5.0], [5.0, 8.0]]])
+    goal = np.array([[[8.0, 5.0], [5.0, 8.0]]])
+    aim, _, used = planner.aim(pos, goal, np.full((1, 2), RADIUS), np.array([[True, False]]),
+                            np.array([[False, True]]), polys)
+    assert not used.any()
+    np.testing.assert_array_equal(aim, goal)
+
+
+def test_blocked_line_aims_round_the_wall_with_clearance():
+    wall = _wall_world()
+    planner = ParkedDetour(1, 6, margin_m=MARGIN)
+    shapes = np.array([[shapely.Point(0, 0)] + wall], dtype=object)
+    pos = np.zeros((1, 6, 2))
+    pos[0, 0] = (3.5, 5.0)
+    goal = pos.copy()
+    goal[0, 0] = (8.0, 5.0)
+    stopped = np.array([[False] + [True] * 5])
+    aim, _, used = planner.aim(pos, goal, np.full((1, 6), RADIUS), ~stopped, stopped, shapes)
+    assert used[0, 0]
+    seg = shapely.LineString([pos[0, 0], aim[0, 0]])
+    union = shapely.union_all(wall)
+    # Oracle: shapely's distance; the grid may cut one cell (0.1 m) into the margin.
+    assert seg.distance(union) >= RADIUS + MARGIN - planner.cell - 1e-9
+    assert np.linalg.norm(aim[0, 0] - pos[0, 0]) <= planner.lookahead + planner.cell
+    assert abs(aim[0, 0, 1] - 5.0) > 1.0  # round the end of the wall, not through it
+
+
+def test_following_the_aims_reaches_a_goal_inside_a_pocket():
+    # Goal (6, 5) inside a U of boxes open to the east; the robot comes from the west.
+    walls = [(5.0, y) for y in (3.6, 4.3, 5.0, 5.7, 6.4)] + [
+        (x, y) for x in (5.7, 6.4, 7.1) for y in (3.6, 6.4)]
+    polys = _boxes(walls)
+    union = shapely.union_all(polys)
+    start, goal = (2.0, 5.0), (6.0, 5.0)
+    # The straight line goes through the wall (so this world needs a detour at all).
+    assert shapely.LineString([start, goal]).intersects(union)
+    trail = _follow(ParkedDetour(1, len(polys) + 1, margin_m=MARGIN), polys, start, goal)
+    assert np.linalg.norm(trail[-1] - goal) < 0.05
+    path = shapely.LineString(trail)
+    assert not path.intersects(union)
+    assert path.distance(union) >= RADIUS + MARGIN - 2 * 0.1  # margin kept within two cells
+
+
+def test_env_reference_unchanged_while_nothing_is_parked():
+    refs = []
+    for detour in (False, True):
+        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=3,
+                       formulation=Formulation(detour=detour))
+        td = env.reset()
+        refs.append(td["agents", "reference", "states"])
+    torch.testing.assert_close(refs[0], refs[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("reference", ["goal", "path"])
+def test_env_reference_aims_round_a_parked_wall(reference):
+    sq = lambda h: [[-h, -h], [h, -h], [h, h], [-h, h]]  # noqa: E731
+    robots = [{"start": [3.5, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": sq(0.25)}]
+    robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": sq(0.3)}
+               for y in (3.6, 4.3, 5.0, 5.7, 6.4)]
+    out = {}
+    for detour in (False, True):
+        env = make_env("custom", robots=robots,
+                       formulation=Formulation(detour=detour, reference=reference))
+        td = env.rand_step(env.reset())  # the wall robots park on their goals at step 1
+        assert td["next", "agents", "arrived"][0, 1:].all()
+        out[detour] = td["next", "agents", "reference", "states"][0, 0]
+    straight, detoured = out[False], out[True]
+    assert torch.allclose(straight[:, 1], torch.tensor(5.0), atol=0.05)  # points along y = 5
+    assert (detoured[-1, 1] - 5.0).abs() > 0.1  # the detour leaves the line
+
+
+@pytest.mark.parametrize("fields, match", [
+    ({"detour_lookahead_m": 0.0}, "detour_lookahead_m"),
+    ({"detour_margin_m": -0.1}, "detour_margin_m"),
+])
+def test_bad_detour_settings_are_rejected(fields, match):
+    with pytest.raises(ValueError, match=match):
+        Formulation(**fields)
+
+
+def test_bad_planner_arguments_are_rejected():
+    with pytest.raises(ValueError, match="cell_m"):
+        ParkedDetour(1, 1, cell_m=0.0)
+    with pytest.raises(ValueError, match="penalty"):
+        ParkedDetour(1, 1, penalty=0.5)
+
+
+def test_goal_next_to_a_parked_robot_moves_to_the_clear_side():
+    box = _boxes([(5.0, 5.0)])[0]
+    shift = 0.25
+    planner = ParkedDetour(1, 2, margin_m=MARGIN, goal_shift_m=shift)
+    shapes = np.array([[shapely.Point(0, 0), box]], dtype=object)
+    stopped = np.array([[False, True]])
+    goal = np.array([[[5.45, 5.0], [5.0, 5.0]]])  # 0.15 m from the box, closer than RADIUS + MARGIN
+    far_goal = np.array([[[8.0, 8.0], [5.0, 5.0]]])
+    pos = np.array([[[8.0, 5.0], [5.0, 5.0]]])
+    for g, moved in ((goal, True), (far_goal, False)):
+        aim, target, used = planner.aim(pos, g, np.full((1, 2), RADIUS), ~stopped, stopped, shapes)
+        if not moved:
+            np.testing.assert_array_equal(target, g)
+            assert not used[0, 0]
+            continue
+        t = target[0, 0]
+        assert used[0, 0]
+        assert np.linalg.norm(t - g[0, 0]) <= shift + 1e-9
+        # Oracle: shapely distance to the parked box grows by (nearly) the whole shift.
+        before, after = box.distance(shapely.Point(g[0, 0])), box.distance(shapely.Point(t))
+        assert after >= before + shift - planner.cell
+        assert t[0] > g[0, 0, 0]  # away from the box, on the side the goal already lay
+
+
+def test_goal_shift_must_stay_inside_the_arrival_radius():
+    with pytest.raises(ValueError, match="detour_goal_shift_m"):
+        make_env("random_polygon", n_robots=3, formulation=Formulation(detour_goal_shift_m=0.3))
+    with pytest.raises(ValueError, match="goal_shift_m"):
+        ParkedDetour(1, 1, goal_shift_m=-0.1)
