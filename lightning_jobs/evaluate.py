@@ -49,6 +49,9 @@ def parse_args(argv=None):
     for flag, what in (("--w-p", "w_p"), ("--w-u", "w_u"), ("--d-safe", "d_safe [m]")):
         p.add_argument(flag, type=float, default=None,
                        help=f"fixed {what} for manual_mpc / dist_mpc (rule_mpc: its base setting)")
+    p.add_argument("--no-detour", action="store_true",
+                   help="MPC controllers without the detour round parked robots "
+                        "(Formulation.detour = False; cells are named e.g. manual_mpc_nodetour)")
     p.add_argument("--label", default=None,
                    help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. '_wp1' "
                         "writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc_wp1); "
@@ -70,7 +73,12 @@ def fixed_params(args: dict) -> dict:
 
 
 def label(args: dict, name: str) -> str:
-    """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given)."""
+    """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given),
+    plus ``_nodetour`` for an MPC controller run with ``--no-detour``."""
+    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
+
+    if args.get("no_detour") and name in MPC_CONTROLLERS:
+        name += "_nodetour"
     lam = fixed_params(args)
     if not lam:
         return name
@@ -95,6 +103,8 @@ def run_cell(args: dict, name: str, n: int):
     if name == "srl_mpc" and args.get("checkpoint"):
         kw["checkpoint"] = args["checkpoint"]
     kw.update(fixed_params(args))
+    if args.get("no_detour") and name in MPC_CONTROLLERS:
+        kw["detour"] = False
     t0 = time.time()
     res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),

@@ -66,3 +66,28 @@ def test_fixed_lambda_flags_match_a_direct_evaluate_call(tmp_path):
     assert again[0]["path_mean"] == 456.0
     with pytest.raises(SystemExit, match="apply to"):
         main(["--controllers", "orca", "--w-u", "5", "--out", str(tmp_path)] + BASE)
+
+
+def test_no_detour_flag_reaches_the_controller_and_names_the_cell(tmp_path, monkeypatch):
+    import srl_mpc_tensordict.evaluation as evaluation
+
+    seen = []
+    real = evaluation.evaluate
+
+    def spy(name, **kw):
+        seen.append((name, kw.get("detour")))
+        return real(name, **kw)
+
+    monkeypatch.setattr(evaluation, "evaluate", spy)
+    rows = main(["--controllers", "manual_mpc", "orca", "--robots", "3", "--no-detour",
+                 "--out", str(tmp_path)] + BASE)
+    assert seen == [("manual_mpc", False), ("orca", None)]  # ORCA has no formulation
+    assert [r["controller"] for r in rows] == ["manual_mpc_nodetour", "orca"]
+    # --resume finds the labelled cell again and does not take it for a plain one.
+    _mark(tmp_path, "123.0")
+    seen.clear()
+    again = main(["--controllers", "manual_mpc", "--robots", "3", "--no-detour", "--resume",
+                  "--out", str(tmp_path)] + BASE)
+    assert seen == [] and again[0]["path_mean"] == 123.0
+    main(["--controllers", "manual_mpc", "--robots", "3", "--resume", "--out", str(tmp_path)] + BASE)
+    assert seen == [("manual_mpc", None)]

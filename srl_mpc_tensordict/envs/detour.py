@@ -15,7 +15,7 @@ next to a parked robot are not counted as blocked) gets a Dijkstra distance-to-g
 (8-connected; cells closer than that cost ``detour_penalty`` times more, so the
 field is finite everywhere and a robot already inside the margin leaves it the short way). Its
 reference is then aimed at the farthest point, up to ``detour_lookahead_m`` along the
-steepest-descent path, that it sees in a straight line without going deeper into the margin.
+shortest path (Dijkstra's predecessors), that it sees in a straight line without going deeper into the margin.
 Robots whose segment is free keep the plain goal reference, bit for bit.
 
 A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
@@ -36,7 +36,6 @@ from scipy.sparse.csgraph import dijkstra
 
 # 8-connected grid moves (the four forward ones; edges are added both ways).
 _MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
-_NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy])
 
 
 class ParkedDetour:
@@ -116,34 +115,52 @@ class ParkedDetour:
         # the polygon edge lying between centres (0 inside).
         return np.maximum(ndimage.distance_transform_edt(~occ) * self.cell - 0.5 * self.cell, 0.0)
 
-    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float) -> np.ndarray:
-        key = (bi, i)
+    def _graph(self, bi: int, thr: float) -> csr_matrix:
+        """The grid graph of world ``bi`` for clearance ``thr`` (cached while the world's static
+        set is unchanged; robots needing the same clearance share it)."""
+        key = (bi, "graph", round(thr, 6))
         cached = self._fields.get(key)
-        tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
-        if cached is not None and cached[0] == tag:
+        if cached is not None and cached[0] == self._key[bi]:
             return cached[1]
         cost = np.where(self._clear[bi] < thr, self.penalty, 1.0).ravel()
         w = self._len * 0.5 * (cost[self._src] + cost[self._dst])
         m = self.size * self.size
         graph = csr_matrix((np.r_[w, w], (np.r_[self._src, self._dst], np.r_[self._dst, self._src])),
                            shape=(m, m))
+        self._fields[key] = (self._key[bi], graph)
+        return graph
+
+    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float) -> np.ndarray:
+        """(size², ) predecessor of every cell on its shortest path to ``goal`` (−9999 at the
+        goal), from scipy's Dijkstra rooted at the goal cell."""
+        key = (bi, i)
+        cached = self._fields.get(key)
+        tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
+        if cached is not None and cached[0] == tag:
+            return cached[1]
         gi, gj = self._cells(goal)
-        dist = dijkstra(graph, indices=gi * self.size + gj).reshape(self.size, self.size)
-        self._fields[key] = (tag, dist)
-        return dist
+        _, pred = dijkstra(self._graph(bi, thr), indices=gi * self.size + gj,
+                           return_predecessors=True)
+        self._fields[key] = (tag, pred)
+        return pred
 
     def _sample(self, clear: np.ndarray, xy: np.ndarray) -> np.ndarray:
         i, j = np.moveaxis(self._cells(xy), -1, 0)
         return clear[i, j]
 
-    def _blocked(self, clear: np.ndarray, start: np.ndarray, ends: np.ndarray, thr: float) -> np.ndarray:
-        """(E,) whether the segments start → ends[e] dip below min(thr, clearance at either end)."""
-        length = np.linalg.norm(ends - start, axis=-1).max(initial=0.0)
-        steps = max(2, int(np.ceil(length / (0.5 * self.cell))) + 1)
-        t = np.linspace(0.0, 1.0, steps)
-        pts = start + t[None, :, None] * (ends - start)[:, None, :]  # (E, S, 2)
-        c = self._sample(clear, pts)
-        floor = np.minimum(thr, np.minimum(c[:, :1], c[:, -1:]))
+    def _blocked(self, clear: np.ndarray, start: np.ndarray, ends: np.ndarray, thr) -> np.ndarray:
+        """(E,) whether the segments start[e] → ends[e] dip below min(thr, clearance at either
+        end) (``start`` (2,) or (E, 2), ``thr`` scalar or (E,)). Each segment is sampled every
+        half cell from its start, independently of the others."""
+        start = np.broadcast_to(start, ends.shape)
+        seg = ends - start
+        length = np.linalg.norm(seg, axis=-1)
+        step = 0.5 * self.cell
+        k = np.arange(int(np.ceil(length.max(initial=0.0) / step)) + 1)
+        t = np.minimum(k[None, :] * step / np.maximum(length, 1e-12)[:, None], 1.0)  # (E, S)
+        c = self._sample(clear, start[:, None, :] + t[..., None] * seg[:, None, :])
+        floor = np.minimum(np.asarray(thr, dtype=np.float64).reshape(-1, 1),
+                           np.minimum(c[:, :1], c[:, -1:]))
         # Half a cell of slack: the sampled clearance is a nearest-cell value.
         return (c < floor - 0.5 * self.cell).any(-1)
 
@@ -177,19 +194,24 @@ class ParkedDetour:
             clear = self._clear[bi]
             if not np.isfinite(clear).any():
                 continue
-            for i in np.nonzero(active[bi])[0]:
-                # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
-                thr = 0.5 * self.cell * np.ceil((float(radius[bi, i]) + self.margin) / (0.5 * self.cell))
-                p, g = pos[bi, i], goal[bi, i]
-                if self.goal_shift_m > 0:
-                    g = self._shift_goal(clear, g, thr)
-                    if (g != goal[bi, i]).any():
-                        target[bi, i] = g
-                        aim[bi, i] = g
-                        used[bi, i] = True
-                if not self._blocked(clear, p, g[None], thr)[0]:
-                    continue
-                aim[bi, i] = self._aim_one(self._field(bi, i, g, thr), clear, p, g, thr)
+            idx = np.nonzero(active[bi])[0]
+            if not idx.size:
+                continue
+            # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
+            half = 0.5 * self.cell
+            thr = half * np.ceil((radius[bi, idx] + self.margin) / half - 1e-9)
+            goals = goal[bi, idx].copy()
+            if self.goal_shift_m > 0:
+                for e, i in enumerate(idx):
+                    goals[e] = self._shift_goal(clear, goal[bi, i], float(thr[e]))
+                shifted = (goals != goal[bi, idx]).any(-1)
+                target[bi, idx] = goals
+                aim[bi, idx] = goals
+                used[bi, idx] |= shifted
+            blocked = self._blocked(clear, pos[bi, idx], goals, thr)
+            for e in np.nonzero(blocked)[0]:
+                i, g, t = idx[e], goals[e], float(thr[e])
+                aim[bi, i] = self._aim_one(self._field(bi, i, g, t), clear, pos[bi, i], g, t)
                 used[bi, i] = True
         return aim, target, used
 
@@ -213,24 +235,23 @@ class ParkedDetour:
         best = np.nonzero(c >= c.max() - 1e-12)[0]
         return pts[best[np.argmin(off[best])]]
 
-    def _aim_one(self, dist: np.ndarray, clear: np.ndarray, p: np.ndarray, g: np.ndarray,
+    def _aim_one(self, pred: np.ndarray, clear: np.ndarray, p: np.ndarray, g: np.ndarray,
                  thr: float) -> np.ndarray:
-        cell = self._cells(p)
-        goal_cell = self._cells(g)
+        ci, cj = self._cells(p)
+        node = int(ci * self.size + cj)
         path = []
         for _ in range(int(np.ceil(self.lookahead / self.cell))):
-            if (cell == goal_cell).all():
+            node = int(pred[node])
+            if node < 0:  # the goal cell (or cut off, which the finite costs rule out)
                 break
-            nb = np.clip(cell + _NEIGHBOURS, 0, self.size - 1)
-            k = int(np.argmin(dist[nb[:, 0], nb[:, 1]]))
-            if dist[nb[k, 0], nb[k, 1]] >= dist[cell[0], cell[1]]:
-                break
-            cell = nb[k]
-            path.append(cell)
+            path.append(node)
         if not path:
             return g.copy()
-        pts = self.lo + self.cell * np.array(path, dtype=np.float64)
-        if (path[-1] == goal_cell).all():
+        cells = np.array(path)
+        pts = self.lo + self.cell * np.stack([cells // self.size, cells % self.size], -1)
+        gi, gj = self._cells(g)
+        if path[-1] == gi * self.size + gj:
+            pts = pts.astype(np.float64)
             pts[-1] = g
         free = ~self._blocked(clear, p, pts, thr)
         # The farthest path point in sight; none in sight (the robot is in a corner of the

@@ -1,0 +1,28 @@
+# Stage 3 candidate: fine-tune the shipped policy with the detour reference (Formulation.detour,
+# now a default) in the loop.
+#   python lightning_jobs/train.py --config configs/srl_mpc_detour.yaml --threads 1
+# Same as configs/srl_mpc_dsafe.yaml except:
+#   init_from    the shipped stage-2 policy.
+#   frames       1.3 M (stage 2 peaked after 0.62 M).
+#   val_robots   25: at N = 20 the shipped policy already validates at 90 % with the detour, so
+#                N = 25 is where checkpoints differ.
+#   val_every    100 batches (~208 k frames).
+init_from: srl_mpc_tensordict/checkpoints/srl_mpc.pt
+frames: 1300000
+lambda0_w_p: 0.01
+lambda0_w_u: 10.0
+lambda0_d_safe: 0.2
+reward_progress: 1.0
+reward_barrier: fixed
+reward_timeout: 20.0
+init_log_scale: -1.5
+n_robots: 20
+num_envs: 4
+collector: multisync
+workers: 2
+val_robots: 25
+val_episodes: 32
+val_every: 100
+ckpt_every: 20
+out_dir: outputs/train_v5
+run_name: srl-mpc-detour
