@@ -26,3 +26,5 @@ val_every: 100
 ckpt_every: 20
 out_dir: outputs/train_v5
 run_name: srl-mpc-detour
+# The detour in the loop (the point of this stage).
+detour: true

@@ -27,3 +27,5 @@ val_every: 150
 ckpt_every: 20
 out_dir: outputs/train_v3
 run_name: srl-mpc-dsafe
+# Trained before the detour existed: keep it off to reproduce the shipped weights.
+detour: false

@@ -21,3 +21,5 @@ val_every: 250
 ckpt_every: 20
 out_dir: outputs/train_v2
 run_name: srl-mpc-manual-init
+# Trained before the detour existed: keep it off to reproduce the shipped weights.
+detour: false

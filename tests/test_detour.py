@@ -93,27 +93,73 @@ def test_following_the_aims_reaches_a_goal_inside_a_pocket():
     assert path.distance(union) >= RADIUS + MARGIN - 2 * 0.1  # margin kept within two cells
 
 
-def test_env_reference_unchanged_while_nothing_is_parked():
+def _square(h):
+    return [[-h, -h], [h, -h], [h, h], [-h, h]]
+
+
+def test_env_reference_unchanged_for_a_robot_whose_line_is_free():
+    # Two robots park at once off robot 0's line (2, 5) → (8, 5): the planner has a map, robot 0
+    # is not blocked, and its reference is the plain one bit for bit.
+    robots = [{"start": [2.0, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": _square(0.25)}]
+    robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": _square(0.3)}
+               for y in (8.0, 2.0)]
     refs = []
     for detour in (False, True):
-        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=3,
-                       formulation=Formulation(detour=detour))
+        env = make_env("custom", robots=robots, formulation=Formulation(detour=detour))
         td = env.reset()
-        refs.append(td["agents", "reference", "states"])
+        td.set(("agents", "action"), torch.tensor([[[0.2, 0.0]] * 3]))  # the same for both
+        td = env.step(td)
+        assert td["next", "agents", "arrived"][0, 1:].all()
+        refs.append(td["next", "agents", "reference", "states"][0, 0])
+    assert np.isfinite(env.base_env._detour._clear[0]).any()  # the parked robots are on the map
     torch.testing.assert_close(refs[0], refs[1], rtol=0, atol=0)
+
+
+def test_an_episode_does_not_depend_on_the_worlds_before_it():
+    # The detour's maps are per world and cleared on reset: episode 1 after episode 0 in the same
+    # env gives the same record as episode 1 alone.
+    from srl_mpc_tensordict import make_controller
+    from srl_mpc_tensordict.envs.scenarios import WorldConfig
+    from srl_mpc_tensordict.evaluation.runner import run_episodes
+
+    ctrl = make_controller("manual_mpc")
+    used = []
+
+    def make():
+        env = make_env("random_polygon", n_robots=12, num_envs=1, seed=5,
+                       world=WorldConfig(max_steps=150), **ctrl.env_kwargs())
+        planner = env.base_env._detour
+        aim = planner.aim
+
+        def spy(*a, **k):
+            out = aim(*a, **k)
+            used.append(bool(out[2].any()))
+            return out
+
+        planner.aim = spy
+        return env
+
+    with torch.no_grad():
+        both, _, _ = run_episodes(ctrl, make(), [0, 1])
+        alone, _, _ = run_episodes(ctrl, make(), [1])
+    assert any(used)  # the detour was active somewhere, so a stale map would show
+    for key in ("outcome", "arrived", "collided", "steps"):
+        assert both[1][key] == alone[0][key]
+    np.testing.assert_array_equal(both[1]["paths_m"], alone[0]["paths_m"])
 
 
 @pytest.mark.parametrize("reference", ["goal", "path"])
 def test_env_reference_aims_round_a_parked_wall(reference):
-    sq = lambda h: [[-h, -h], [h, -h], [h, h], [-h, h]]  # noqa: E731
-    robots = [{"start": [3.5, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": sq(0.25)}]
-    robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": sq(0.3)}
+    robots = [{"start": [3.5, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": _square(0.25)}]
+    robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": _square(0.3)}
                for y in (3.6, 4.3, 5.0, 5.7, 6.4)]
     out = {}
     for detour in (False, True):
         env = make_env("custom", robots=robots,
                        formulation=Formulation(detour=detour, reference=reference))
-        td = env.rand_step(env.reset())  # the wall robots park on their goals at step 1
+        td = env.reset()
+        td.set(("agents", "action"), torch.zeros(1, 6, 2))
+        td = env.step(td)  # the wall robots park on their goals at step 1
         assert td["next", "agents", "arrived"][0, 1:].all()
         out[detour] = td["next", "agents", "reference", "states"][0, 0]
     straight, detoured = out[False], out[True]
@@ -166,3 +212,30 @@ def test_goal_shift_must_stay_inside_the_arrival_radius():
         make_env("random_polygon", n_robots=3, formulation=Formulation(detour_goal_shift_m=0.3))
     with pytest.raises(ValueError, match="goal_shift_m"):
         ParkedDetour(1, 1, goal_shift_m=-0.1)
+
+
+def test_training_config_sets_the_detour_and_old_policy_files_keep_it_off(tmp_path):
+    import argparse
+
+    from srl_mpc_tensordict import make_controller
+    from srl_mpc_tensordict.training.config import build_parser, config_from_args
+
+    def form(*argv, config=None):
+        return config_from_args(build_parser().parse_args(list(argv)), config).formulation_preset()
+
+    assert form().detour is True  # the default preset
+    assert form("--formulation", "literal").detour is False
+    assert form("--detour", "false").detour is False
+    assert form("--formulation", "literal", "--detour", "yes").detour is True
+    (tmp_path / "c.yaml").write_text("detour: false\n")
+    assert form(config=str(tmp_path / "c.yaml")).detour is False
+    with pytest.raises((SystemExit, argparse.ArgumentTypeError)):
+        build_parser().parse_args(["--detour", "maybe"])
+    # A policy file written before the field existed was trained without it.
+    from pathlib import Path
+
+    stage1_file = Path(__file__).resolve().parents[1] / "results/srl_mpc/stage1/policy.pt"
+    stage1 = make_controller("srl_mpc", checkpoint=str(stage1_file))
+    assert "detour" not in stage1.checkpoint["formulation"]
+    assert stage1.formulation.detour is False
+    assert make_controller("srl_mpc").formulation.detour is True  # the shipped file names it

@@ -519,9 +519,12 @@ class PolygonCrowdEnv(EnvBase):
             length = seg.norm(dim=-1)
             direction = seg / length.clamp_min(1e-9)[..., None]
             s0 = torch.zeros_like(length)
+        goal_pt = self._goal
         if self._detour is not None:
-            used, aim_dir, target = self._detour_direction()
+            line_start = origin + s0[..., None] * direction if f.reference == "path" else None
+            used, aim_dir, target = self._detour_direction(line_start)
             if used.any():
+                goal_pt = torch.where(used[..., None], target, goal_pt)
                 # A blocked robot's reference starts at its position and heads for the aim point.
                 d_goal = (target - pos).norm(dim=-1)
                 origin = torch.where(used[..., None], pos, origin)
@@ -540,7 +543,7 @@ class PolygonCrowdEnv(EnvBase):
             v_ref = v_ref * scale.clamp(0.0, 1.0)
         if f.ref_turn_cap:
             # Radius of the circle tangent to the heading through the goal: d / (2 |sin α|).
-            d_goal = (self._goal - pos).norm(dim=-1)
+            d_goal = (goal_pt - pos).norm(dim=-1)
             cap = lim.w_max_radps * d_goal / (2.0 * torch.sin(alpha).abs()).clamp_min(1e-9)
             v_ref = torch.minimum(v_ref, cap)
         ks = torch.arange(0, t + 1, dtype=torch.float64)
@@ -554,7 +557,8 @@ class PolygonCrowdEnv(EnvBase):
         controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
         return states, controls
 
-    def _detour_direction(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def _detour_direction(self, line_start: torch.Tensor | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, N) bool robots that need a detour, (B, N, 2) unit directions to their aim points and
         (B, N, 2) the (possibly shifted) goals their references end at."""
         stopped = (self._arrived | self._collided)
@@ -563,7 +567,8 @@ class PolygonCrowdEnv(EnvBase):
         aim, target, used = self._detour.aim(
             pos.numpy(), self._goal.numpy(),
             (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
-            (~stopped).numpy(), stopped.numpy(), polys, self._obstacle_geoms)
+            (~stopped).numpy(), stopped.numpy(), polys, self._obstacle_geoms,
+            None if line_start is None else line_start.numpy())
         to_aim = torch.as_tensor(aim) - pos
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
                 torch.as_tensor(target))

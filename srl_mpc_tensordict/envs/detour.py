@@ -14,8 +14,8 @@ current d_safe and ``detour_margin_m``; deeper than at either end, so robots tha
 next to a parked robot are not counted as blocked) gets a Dijkstra distance-to-goal field over the grid
 (8-connected; cells closer than that cost ``detour_penalty`` times more, so the
 field is finite everywhere and a robot already inside the margin leaves it the short way). Its
-reference is then aimed at the farthest point, up to ``detour_lookahead_m`` along the
-shortest path (Dijkstra's predecessors), that it sees in a straight line without going deeper into the margin.
+reference is then aimed at the farthest point, up to ``detour_lookahead_m`` of grid steps along
+the shortest path (Dijkstra's predecessors), that it sees in a straight line without going deeper into the margin.
 Robots whose segment is free keep the plain goal reference, bit for bit.
 
 A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
@@ -24,6 +24,11 @@ within that radius (below the 0.3 m arrival radius), to where the clearance is l
 
 scipy's csgraph Dijkstra and ndimage's Euclidean distance transform do the graph search and the
 clearance map; shapely rasterises the polygons. Everything is deterministic.
+
+Known limits: a stopped polygon that holds no cell centre (a footprint of about 0.1 m, ~0.1 % of
+random footprints) is not on the map, so the planner does not plan round it (the MPC still
+avoids it). Reference points run on along the aim direction, clipped at the goal distance, not
+at the aim point.
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ class ParkedDetour:
         extent_m: (low, high) of the square grid [m] (robots outside are clamped onto it).
         cell_m: grid resolution [m]; margin_m: clearance added to a robot's circumscribed radius
             [m]; penalty: cost factor of cells inside that clearance; lookahead_m: how far along
-            the path the aim point may lie [m]; goal_shift_m: how far a goal that lies closer
+            the path the aim point may lie [m], counted as ``lookahead_m / cell_m`` grid steps
+            (a diagonal step counts as one, so up to √2 times that on diagonals); goal_shift_m: how far a goal that lies closer
             than the needed clearance to the static set may move away from it [m] (0 = never;
             keep it below the arrival radius so that the shifted goal still counts as arrived).
     """
@@ -111,6 +117,8 @@ class ParkedDetour:
             i0, j0 = self._cells(np.array([x0, y0]) - self.cell)
             i1, j1 = self._cells(np.array([x1, y1]) + self.cell) + 1
             occ[i0:i1, j0:j1] |= shapely.contains_xy(g, self._gx[i0:i1, j0:j1], self._gy[i0:i1, j0:j1])
+        if not occ.any():  # nothing large enough to hold a cell centre: nothing to plan round
+            return np.full((self.size, self.size), np.inf)
         # Distance from each free cell centre to the nearest occupied one, less half a cell for
         # the polygon edge lying between centres (0 inside).
         return np.maximum(ndimage.distance_transform_edt(~occ) * self.cell - 0.5 * self.cell, 0.0)
@@ -166,7 +174,8 @@ class ParkedDetour:
 
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
-            stopped: np.ndarray, stopped_polys, obstacle_polys=None) -> tuple[np.ndarray, np.ndarray]:
+            stopped: np.ndarray, stopped_polys, obstacle_polys=None, line_start=None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Aim points for the reference.
 
         Args:
@@ -174,7 +183,10 @@ class ParkedDetour:
             needs besides ``margin_m`` [m] (the env passes circumscribed radius + d_safe);
             active: (B, N) bool robots that still drive; stopped: (B, N) bool arrived or collided
             robots (the static set); stopped_polys: (B, N) shapely world polygons of the robots;
-            obstacle_polys: (B, M) shapely obstacle parts or None.
+            obstacle_polys: (B, M) shapely obstacle parts or None; line_start: (B, N, 2) where
+            the line the reference follows starts, if not at the robot (the path reference's
+            projection onto its start → goal line): a robot also counts as blocked when that
+            line is.
 
         Returns:
             aim (B, N, 2) [m] (the goal where no detour is needed), target (B, N, 2) the goal the
@@ -209,6 +221,8 @@ class ParkedDetour:
                 aim[bi, idx] = goals
                 used[bi, idx] |= shifted
             blocked = self._blocked(clear, pos[bi, idx], goals, thr)
+            if line_start is not None:
+                blocked |= self._blocked(clear, line_start[bi, idx], goals, thr)
             for e in np.nonzero(blocked)[0]:
                 i, g, t = idx[e], goals[e], float(thr[e])
                 aim[bi, i] = self._aim_one(self._field(bi, i, g, t), clear, pos[bi, i], g, t)

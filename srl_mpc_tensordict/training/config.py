@@ -51,6 +51,10 @@ class TrainConfig:
             paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
         reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
         init_log_scale: initial log-scale of the pre-tanh Δλ Gaussian of fresh networks (−1).
+        detour: ``Formulation.detour`` of the training env and the exported policy (None = the
+            preset's value: on for ``"default"``, off for ``"literal"``). The shipped weights
+            were trained without it (``configs/srl_mpc_manual_init.yaml`` and
+            ``srl_mpc_dsafe.yaml`` set ``false``).
     """
 
     frames: int = 10_000_000
@@ -91,6 +95,7 @@ class TrainConfig:
     reward_barrier: str = "own"
     reward_timeout: float = 0.0
     init_log_scale: float = -1.0
+    detour: bool | None = None
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
@@ -139,6 +144,13 @@ class TrainConfig:
         high = tuple(x if n in frozen else hi for n, x, hi in zip(names, initial, base.high))
         return ParamSpace(initial=initial, low=low, high=high)
 
+    def formulation_preset(self):
+        """The training env's :class:`~srl_mpc_tensordict.config.Formulation`."""
+        from ..config import Formulation
+
+        extra = {} if self.detour is None else {"detour": bool(self.detour)}
+        return Formulation.preset(self.formulation, **extra)
+
     def reward_config(self):
         from ..config import RewardConfig
 
@@ -169,12 +181,23 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _parse_bool(text: str) -> bool:
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean; allowed: true/false, yes/no, 1/0")
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     """An argparse parser with one flag per :class:`TrainConfig` field (default from the class)."""
     p = parser or argparse.ArgumentParser()
     for f in fields(TrainConfig):
         default = f.default
         kind = type(default) if default is not None else str
+        if "bool" in str(f.type):
+            kind = _parse_bool
         help_ = f"default: {default!r}"
         p.add_argument(_flag(f.name), dest=f.name, type=kind, default=None, help=help_)
     return p

@@ -107,7 +107,7 @@ class PPOModule(pl.LightningModule):
         # resume that changes a field (e.g. --frames) must not re-log it, MLflow params being
         # immutable.
         self.save_hyperparameters(cfg.to_dict(), logger=False)
-        self.formulation = Formulation.preset(cfg.formulation)
+        self.formulation = cfg.formulation_preset()
         self.limits = RobotLimits()
         self.param_space = cfg.param_space()
         self.networks = PolicyNetworks(init_log_scale=cfg.init_log_scale)
