@@ -18,12 +18,18 @@ def _boxes(centres, half=0.3):
     return [shapely.box(x - half, y - half, x + half, y + half) for x, y in centres]
 
 
+def _vertices(polys):
+    """(1, 1 + P, 4, 2) world vertices: a placeholder for the (active) robot 0, then the boxes."""
+    boxes = [np.asarray(p.exterior.coords)[:4] for p in polys]
+    return np.stack([np.asarray(_boxes([(0.0, 0.0)], 0.1)[0].exterior.coords)[:4]] + boxes)[None]
+
+
 def _follow(planner, polys, start, goal, steps=400, step_m=0.1):
     """Move a point 0.1 m per step towards the planner's aim; returns the visited points."""
     stopped = np.ones((1, len(polys) + 1), dtype=bool)
     stopped[0, 0] = False
     active = ~stopped
-    shapes = np.array([[shapely.Point(0, 0)] + polys], dtype=object)
+    shapes = _vertices(polys)
     p = np.array(start, dtype=float)
     trail = [p.copy()]
     g = np.array(goal, dtype=float)
@@ -49,7 +55,7 @@ def _wall_world():
 
 def test_free_line_keeps_the_goal():
     planner = ParkedDetour(1, 2, margin_m=MARGIN)
-    polys = np.array([[shapely.Point(0, 0), _boxes([(5.0, 8.0)])[0]]], dtype=object)
+    polys = _vertices(_boxes([(5.0, 8.0)]))
     pos = np.array([[[2.0, 5.0], [5.0, 8.0]]])
     goal = np.array([[[8.0, 5.0], [5.0, 8.0]]])
     aim, _, used = planner.aim(pos, goal, np.full((1, 2), RADIUS), np.array([[True, False]]),
@@ -61,7 +67,7 @@ def test_free_line_keeps_the_goal():
 def test_blocked_line_aims_round_the_wall_with_clearance():
     wall = _wall_world()
     planner = ParkedDetour(1, 6, margin_m=MARGIN)
-    shapes = np.array([[shapely.Point(0, 0)] + wall], dtype=object)
+    shapes = _vertices(wall)
     pos = np.zeros((1, 6, 2))
     pos[0, 0] = (3.5, 5.0)
     goal = pos.copy()
@@ -187,7 +193,7 @@ def test_goal_next_to_a_parked_robot_moves_to_the_clear_side():
     box = _boxes([(5.0, 5.0)])[0]
     shift = 0.25
     planner = ParkedDetour(1, 2, margin_m=MARGIN, goal_shift_m=shift)
-    shapes = np.array([[shapely.Point(0, 0), box]], dtype=object)
+    shapes = _vertices([box])
     stopped = np.array([[False, True]])
     goal = np.array([[[5.45, 5.0], [5.0, 5.0]]])  # 0.15 m from the box, closer than RADIUS + MARGIN
     far_goal = np.array([[[8.0, 8.0], [5.0, 5.0]]])

@@ -487,7 +487,8 @@ class PolygonCrowdEnv(EnvBase):
                                       dt * u[..., k, 0] * torch.sin(x[..., 2]), dt * u[..., k, 1]], -1))
         return torch.stack(s, 2), u
 
-    def reference(self, gsf=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def reference(self, gsf=None, world_v: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
         """Path-tracking reference for k = 1..T (states) and k = 0..T−1 (controls), SPEC §4.
 
         ``Formulation.reference == "path"``: points advance v_ref·Δt per step along the start→goal
@@ -522,7 +523,9 @@ class PolygonCrowdEnv(EnvBase):
         goal_pt = self._goal
         if self._detour is not None:
             line_start = origin + s0[..., None] * direction if f.reference == "path" else None
-            used, aim_dir, target = self._detour_direction(line_start)
+            if world_v is None:
+                world_v = to_world(self._foot, self._state)
+            used, aim_dir, target = self._detour_direction(world_v, line_start)
             if used.any():
                 goal_pt = torch.where(used[..., None], target, goal_pt)
                 # A blocked robot's reference starts at its position and heads for the aim point.
@@ -557,17 +560,16 @@ class PolygonCrowdEnv(EnvBase):
         controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
         return states, controls
 
-    def _detour_direction(self, line_start: torch.Tensor | None = None
+    def _detour_direction(self, world_v: torch.Tensor, line_start: torch.Tensor | None = None
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, N) bool robots that need a detour, (B, N, 2) unit directions to their aim points and
         (B, N, 2) the (possibly shifted) goals their references end at."""
         stopped = (self._arrived | self._collided)
         pos = self._state[..., :2]
-        polys = polygons_from_vertices(to_world(self._foot, self._state).numpy())
         aim, target, used = self._detour.aim(
             pos.numpy(), self._goal.numpy(),
             (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
-            (~stopped).numpy(), stopped.numpy(), polys, self._obstacle_geoms,
+            (~stopped).numpy(), stopped.numpy(), world_v.numpy(), self._obstacle_geoms,
             None if line_start is None else line_start.numpy())
         to_aim = torch.as_tensor(aim) - pos
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
@@ -611,7 +613,7 @@ class PolygonCrowdEnv(EnvBase):
                               self._obstacles if self.n_obstacles else None, active,
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                               obstacle_geoms=self._obstacle_geoms)
-        ref_s, ref_u = self.reference(gsf)
+        ref_s, ref_u = self.reference(gsf, world_v)
         f32 = lambda x: x.to(torch.float32)
         obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
         obs_self = torch.cat([self._vel[..., :1], self._params], -1)

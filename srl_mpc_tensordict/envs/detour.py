@@ -39,6 +39,8 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from ..geometry.gsf import polygons_from_vertices
+
 # 8-connected grid moves (the four forward ones; edges are added both ways).
 _MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
 
@@ -174,7 +176,7 @@ class ParkedDetour:
 
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
-            stopped: np.ndarray, stopped_polys, obstacle_polys=None, line_start=None
+            stopped: np.ndarray, robot_vertices: np.ndarray, obstacle_polys=None, line_start=None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Aim points for the reference.
 
@@ -182,7 +184,8 @@ class ParkedDetour:
             pos, goal: (B, N, 2) positions and goals [m]; radius: (B, N) the clearance each robot
             needs besides ``margin_m`` [m] (the env passes circumscribed radius + d_safe);
             active: (B, N) bool robots that still drive; stopped: (B, N) bool arrived or collided
-            robots (the static set); stopped_polys: (B, N) shapely world polygons of the robots;
+            robots (the static set); robot_vertices: (B, N, V, 2) world vertices of the robots
+            [m] (only the stopped ones are read, when that set changes);
             obstacle_polys: (B, M) shapely obstacle parts or None; line_start: (B, N, 2) where
             the line the reference follows starts, if not at the robot (the path reference's
             projection onto its start → goal line): a robot also counts as blocked when that
@@ -200,7 +203,7 @@ class ParkedDetour:
             if self._key[bi] != key:
                 self.reset([bi])
                 self._key[bi] = key
-                polys = [stopped_polys[bi][j] for j in np.nonzero(stopped[bi])[0]]
+                polys = polygons_from_vertices(robot_vertices[bi][stopped[bi]])
                 obst = None if obstacle_polys is None else obstacle_polys[bi]
                 self._clear[bi] = self._clearance(bi, polys, obst)
             clear = self._clear[bi]

@@ -268,7 +268,29 @@ class ActionDelay(Transform):
         return f"{type(self).__name__}(steps={self.steps})"
 
 
-class DelayedParamsMPC(TensorDictModuleBase):
+class _DelayedMPCStage(TensorDictModuleBase):
+    """Wraps the MPC stage ``mpc`` with a memory of the last K ≥ 0 calls (``steps``), keeping its
+    keys. :meth:`reset` (called by ``Controller.reset``) clears the memory (``_clear``) and
+    resets ``mpc``."""
+
+    def __init__(self, mpc: TensorDictModuleBase, steps: int):
+        super().__init__()
+        self.mpc = mpc
+        self.steps = int(steps)
+        self.in_keys = list(mpc.in_keys)
+        self.out_keys = list(mpc.out_keys)
+        self._clear()
+
+    def _clear(self):
+        raise NotImplementedError
+
+    def reset(self):
+        self._clear()
+        if hasattr(self.mpc, "reset"):
+            self.mpc.reset()
+
+
+class DelayedParamsMPC(_DelayedMPCStage):
     """Runs ``mpc`` with λ = ``("agents","mpc_params")`` from K calls ago (SPEC §7 parameter delay).
 
     Placed where the MPC stage was, after the parameter module (``ConstantParams``,
@@ -283,18 +305,8 @@ class DelayedParamsMPC(TensorDictModuleBase):
         steps: K ≥ 0.
     """
 
-    def __init__(self, mpc: TensorDictModuleBase, steps: int):
-        super().__init__()
-        self.mpc = mpc
-        self.steps = int(steps)
-        self.in_keys = list(mpc.in_keys)
-        self.out_keys = list(mpc.out_keys)
+    def _clear(self):
         self._history: torch.Tensor | None = None
-
-    def reset(self):
-        self._history = None
-        if hasattr(self.mpc, "reset"):
-            self.mpc.reset()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.steps == 0:
@@ -310,7 +322,7 @@ class DelayedParamsMPC(TensorDictModuleBase):
         return tensordict
 
 
-class DelayCompensatedMPC(TensorDictModuleBase):
+class DelayCompensatedMPC(_DelayedMPCStage):
     """Action-delay compensation (ours, not in the paper): plan from where the robot will be.
 
     With an action delay of K steps (:class:`ActionDelay`), the control the MPC outputs now is
@@ -334,19 +346,12 @@ class DelayCompensatedMPC(TensorDictModuleBase):
     """
 
     def __init__(self, mpc: TensorDictModuleBase, steps: int, limits=None):
-        super().__init__()
-        self.mpc = mpc
-        self.steps = int(steps)
+        super().__init__(mpc, steps)
         self.limits = limits if limits is not None else mpc.limits
-        self.in_keys = list(mpc.in_keys)
-        self.out_keys = list(mpc.out_keys)
-        self._queue: torch.Tensor | None = None
         self.last_prediction: torch.Tensor | None = None
 
-    def reset(self):
-        self._queue = None
-        if hasattr(self.mpc, "reset"):
-            self.mpc.reset()
+    def _clear(self):
+        self._queue: torch.Tensor | None = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.steps == 0:

@@ -168,11 +168,6 @@ def read_policy_checkpoint(path=None) -> dict:
     return ckpt
 
 
-# Formulation fields added after policy files were first written, with the value that
-# reproduces those files' training (the literal reading's, which is "off").
-_ADDED_LATER_OFF = {"detour": False}
-
-
 def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                  limits: RobotLimits | None = None, solver: str | None = None,
                  solver_args: dict | None = None, **formulation_fields):
@@ -186,9 +181,9 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
         form = formulation
     elif formulation in (None, "trained"):
         known = {f.name for f in dataclasses.fields(Formulation)}
-        # A file written before a field existed was trained without it: features added later
-        # stay off for it (not at today's default).
-        stored = {**_ADDED_LATER_OFF, **ckpt["formulation"]}
+        # A file written before a field existed was trained without it: a missing field takes
+        # the literal reading's value (features added later are off there), not today's default.
+        stored = {**dataclasses.asdict(Formulation.literal()), **ckpt["formulation"]}
         form = Formulation(**{k: v for k, v in stored.items() if k in known})
     else:
         form = Formulation.preset(formulation)
