@@ -41,10 +41,12 @@ def run(mode: str, args) -> dict:
     module = PPOModule(cfg)
     bucket: dict[str, float] = {}
     if mode == "sync":
-        actor, update, mpc = module.policy.pipeline.module
-        timed = TensorDictSequential(actor, update, mpc)
+        actor, update, mpc, *guard = module.policy.pipeline.module
+        timed = TensorDictSequential(actor, update, mpc, *guard)
         timed.module[0].forward = _Timed(actor.forward, bucket, "policy net")
         timed.module[2].forward = _Timed(mpc.forward, bucket, "MPC solve")
+        if guard:  # Formulation.guard: the braking guard behind the MPC
+            timed.module[3].forward = _Timed(guard[0].forward, bucket, "guard")
     opt = torch.optim.Adam(module.networks.parameters(), lr=cfg.lr)
 
     class _Opt:

@@ -28,3 +28,5 @@ out_dir: outputs/train_v5
 run_name: srl-mpc-detour
 # The detour in the loop (the point of this stage).
 detour: true
+# Trained before the braking guard existed: keep it off to reproduce the weights.
+guard: false

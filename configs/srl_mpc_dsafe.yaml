@@ -29,3 +29,5 @@ out_dir: outputs/train_v3
 run_name: srl-mpc-dsafe
 # Trained before the detour existed: keep it off to reproduce the shipped weights.
 detour: false
+# Trained before the braking guard existed: keep it off to reproduce the weights.
+guard: false

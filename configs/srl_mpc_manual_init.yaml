@@ -23,3 +23,5 @@ out_dir: outputs/train_v2
 run_name: srl-mpc-manual-init
 # Trained before the detour existed: keep it off to reproduce the shipped weights.
 detour: false
+# Trained before the braking guard existed: keep it off to reproduce the weights.
+guard: false

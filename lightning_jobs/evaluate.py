@@ -52,6 +52,9 @@ def parse_args(argv=None):
     p.add_argument("--no-detour", action="store_true",
                    help="MPC controllers without the detour round parked robots "
                         "(Formulation.detour = False; cells are named e.g. manual_mpc_nodetour)")
+    p.add_argument("--no-guard", action="store_true",
+                   help="MPC controllers without the braking guard behind the MPC "
+                        "(Formulation.guard = False; cells are named e.g. manual_mpc_noguard)")
     p.add_argument("--label", default=None,
                    help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. '_wp1' "
                         "writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc_wp1); "
@@ -74,11 +77,15 @@ def fixed_params(args: dict) -> dict:
 
 def label(args: dict, name: str) -> str:
     """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given),
-    plus ``_nodetour`` for an MPC controller run with ``--no-detour``."""
+    plus ``_nodetour`` / ``_noguard`` for an MPC controller run with ``--no-detour`` /
+    ``--no-guard``."""
     from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
 
-    if args.get("no_detour") and name in MPC_CONTROLLERS:
+    mpc = name in MPC_CONTROLLERS
+    if args.get("no_detour") and mpc:
         name += "_nodetour"
+    if args.get("no_guard") and mpc:
+        name += "_noguard"
     lam = fixed_params(args)
     if not lam:
         return name
@@ -105,6 +112,8 @@ def run_cell(args: dict, name: str, n: int):
     kw.update(fixed_params(args))
     if args.get("no_detour") and name in MPC_CONTROLLERS:
         kw["detour"] = False
+    if args.get("no_guard") and name in MPC_CONTROLLERS:
+        kw["guard"] = False
     t0 = time.time()
     res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),

@@ -87,6 +87,13 @@ class Formulation:
         increment_limits: enforce |Δu| bounds in the QP.
         lin_speed_floor_mps: linearise a (nearly) stopped robot as if it moved at this speed, so
             steering stays visible to the linear model (0 = literal).
+
+    Behind the MPC:
+        guard: a robot keeps its MPC command only if, going on and then braking, it stays
+            ``guard_margin_m`` clear of what every other robot may do (go on or brake) and of the
+            obstacles; otherwise it brakes (``modules/guard.py``; the HOCBF terms are soft, and in
+            crowds they give way; False = literal).
+        guard_margin_m: clearance the guard keeps at every predicted step [m].
     """
 
     horizon: int = 5
@@ -114,6 +121,8 @@ class Formulation:
     omega_weight_scale: float = 0.0
     increment_limits: bool = True
     lin_speed_floor_mps: float = 0.0
+    guard: bool = True
+    guard_margin_m: float = 0.02
 
     def __post_init__(self):
         _choice("reference", self.reference, ("path", "goal"))
@@ -136,7 +145,7 @@ class Formulation:
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
-                     "detour_margin_m", "detour_goal_shift_m"):
+                     "detour_margin_m", "detour_goal_shift_m", "guard_margin_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
         if not self.detour_lookahead_m > 0:
@@ -172,6 +181,8 @@ class Formulation:
             "omega_weight_scale": 1.0,
             "increment_limits": True,
             "lin_speed_floor_mps": 0.0,
+            "guard": False,
+            "guard_margin_m": 0.02,
         }
         base.update(overrides)
         return cls(**base)

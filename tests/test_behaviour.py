@@ -86,7 +86,7 @@ def test_literal_reading_stays_selectable():
     assert lit == Formulation.literal()
     changed = {f.name for f in dataclasses.fields(Formulation)
                if getattr(Formulation(), f.name) != getattr(lit, f.name)}
-    assert changed == {"reference", "ref_taper_m", "avoid_turn_rad", "avoid_turn_static", "detour",
+    assert changed == {"reference", "ref_taper_m", "avoid_turn_rad", "avoid_turn_static", "detour", "guard",
                        "rho_obs", "omega_weight_scale"}
 
 

@@ -91,3 +91,20 @@ def test_no_detour_flag_reaches_the_controller_and_names_the_cell(tmp_path, monk
     assert seen == [] and again[0]["path_mean"] == 123.0
     main(["--controllers", "manual_mpc", "--robots", "3", "--resume", "--out", str(tmp_path)] + BASE)
     assert seen == [("manual_mpc", None)]
+
+
+def test_no_guard_flag_reaches_the_controller_and_names_the_cell(tmp_path, monkeypatch):
+    import srl_mpc_tensordict.evaluation as evaluation
+
+    seen = []
+    real = evaluation.evaluate
+
+    def spy(name, **kw):
+        seen.append((name, kw.get("guard"), kw.get("detour")))
+        return real(name, **kw)
+
+    monkeypatch.setattr(evaluation, "evaluate", spy)
+    rows = main(["--controllers", "manual_mpc", "orca", "--robots", "3", "--no-guard",
+                 "--no-detour", "--out", str(tmp_path)] + BASE)
+    assert seen == [("manual_mpc", False, False), ("orca", None, None)]
+    assert [r["controller"] for r in rows] == ["manual_mpc_nodetour_noguard", "orca"]

@@ -339,7 +339,7 @@ def test_delay_compensation_changes_the_plan_and_refuses_baselines():
 
     plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
     comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
-    assert plain.module[-1].__class__ is SRLMPCModule
-    assert comp.module[-1].__class__ is not SRLMPCModule
+    assert SRLMPCModule in [m.__class__ for m in plain.module]
+    assert SRLMPCModule not in [m.__class__ for m in comp.module]  # wrapped
     with pytest.raises(ValueError, match="compensate=True needs a controller with an MPC stage"):
         make_perturbation("action_delay", 1, make_controller("orca"), compensate=True)

@@ -82,6 +82,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
                "vo_polytope": baselines.VOPolytopeController}[name]
         return Controller(name, cls(limits, **overrides), formulation=Formulation())
 
+    from .guard import BrakeGuard
     from .mpc import SRLMPCModule
     from .params import ConstantParams, StuckRuleParams
 
@@ -110,4 +111,5 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
             raise ValueError(f"make_controller({name!r}): unknown options {sorted(overrides)}")
         w = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), MANUAL_PARAMS))
         params = ConstantParams(*w)
-    return Controller(name, params, SRLMPCModule(form, limits, **mpc_kw), formulation=form)
+    return Controller(name, params, SRLMPCModule(form, limits, **mpc_kw),
+                      *BrakeGuard.for_formulation(form, limits), formulation=form)

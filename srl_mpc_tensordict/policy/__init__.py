@@ -52,11 +52,13 @@ class SRLMPCPolicy:
     """What :func:`make_srl_mpc_policy` returns.
 
     Attributes:
-        pipeline: ``actor → ParameterUpdate → SRLMPCModule`` (collection; samples Δλ).
+        pipeline: ``actor → ParameterUpdate → SRLMPCModule [→ BrakeGuard]`` (collection; samples
+            Δλ; the guard where ``formulation.guard`` is set).
         actor: probabilistic actor writing ``("agents","delta_params")`` and its log-prob.
         critic: value module writing ``("agents","state_value")``.
         networks: the weights (``state_dict`` of a checkpoint).
         mpc: the ``SRLMPCModule`` of the pipeline.
+        guard: ``[BrakeGuard]`` behind it, or ``[]``.
     """
 
     pipeline: TensorDictSequential
@@ -64,6 +66,7 @@ class SRLMPCPolicy:
     critic: TensorDictSequential
     networks: PolicyNetworks
     mpc: TensorDictModuleBase
+    guard: list
 
 
 def make_srl_mpc_policy(
@@ -81,6 +84,7 @@ def make_srl_mpc_policy(
     increment bounds of ``params`` (SPEC §5); ``ParameterUpdate`` applies λ ← clip(λ + Δλ, Λ) to
     ``("agents","mpc_params")``; the MPC writes ``("agents","action")``.
     """
+    from ..modules.guard import BrakeGuard
     from ..modules.mpc import DEFAULT_SOLVER, SRLMPCModule
     from ..modules.params import ParameterUpdate
 
@@ -103,8 +107,9 @@ def make_srl_mpc_policy(
         encoder, TensorDictModule(networks.critic, in_keys=[FEATURE], out_keys=[VALUE])
     )
     mpc = SRLMPCModule(formulation, limits, solver or DEFAULT_SOLVER, solver_args)
-    pipeline = TensorDictSequential(actor, ParameterUpdate(params), mpc)
-    return SRLMPCPolicy(pipeline, actor, critic, networks, mpc)
+    guard = BrakeGuard.for_formulation(mpc.formulation, mpc.limits)
+    pipeline = TensorDictSequential(actor, ParameterUpdate(params), mpc, *guard)
+    return SRLMPCPolicy(pipeline, actor, critic, networks, mpc, guard)
 
 
 class DeterministicActor(TensorDictModuleBase):
@@ -121,13 +126,13 @@ class DeterministicActor(TensorDictModuleBase):
 
 
 def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: ParamSpace):
-    """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC,
-    carrying the formulation and the λ space (initial λ) its envs must use."""
+    """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC
+    (→ its guard), carrying the formulation and the λ space (initial λ) its envs must use."""
     from ..modules.params import ParameterUpdate
     from ..modules.registry import Controller
 
     return Controller("srl_mpc", DeterministicActor(policy.actor), ParameterUpdate(params),
-                      policy.mpc, formulation=formulation, params=params)
+                      policy.mpc, *policy.guard, formulation=formulation, params=params)
 
 
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,

@@ -55,6 +55,10 @@ class TrainConfig:
             preset's value: on for ``"default"``, off for ``"literal"``). The shipped weights
             were trained without it (``configs/srl_mpc_manual_init.yaml`` and
             ``srl_mpc_dsafe.yaml`` set ``false``).
+        guard: ``Formulation.guard`` (the braking guard behind the MPC) of the training pipeline
+            and the exported policy (None = the preset's value: on for ``"default"``, off for
+            ``"literal"``). The shipped weights were trained without it (the three stage
+            configs set ``false``).
     """
 
     frames: int = 10_000_000
@@ -96,6 +100,7 @@ class TrainConfig:
     reward_timeout: float = 0.0
     init_log_scale: float = -1.0
     detour: bool | None = None
+    guard: bool | None = None
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
@@ -148,7 +153,8 @@ class TrainConfig:
         """The training env's :class:`~srl_mpc_tensordict.config.Formulation`."""
         from ..config import Formulation
 
-        extra = {} if self.detour is None else {"detour": bool(self.detour)}
+        extra = {k: bool(getattr(self, k)) for k in ("detour", "guard")
+                 if getattr(self, k) is not None}
         return Formulation.preset(self.formulation, **extra)
 
     def reward_config(self):

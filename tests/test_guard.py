@@ -1,0 +1,175 @@
+"""The braking guard (``Formulation.guard``, ``modules/guard.py``) against shapely distances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+import torch
+from tensordict import TensorDict
+
+from srl_mpc_tensordict import keys as K
+from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.envs.crowd_env import apply_command_limits
+from srl_mpc_tensordict.geometry.polygon import pad_polygons, random_polygon, to_world
+from srl_mpc_tensordict.modules.guard import GUARD, BrakeGuard
+from srl_mpc_tensordict.modules.mpc import unicycle_step
+from srl_mpc_tensordict.modules.registry import make_controller
+
+LIM = RobotLimits()
+
+
+def _td(state, vel, foot, goal, action, stopped=None, obstacles=None):
+    b, n = state.shape[:2]
+    stopped = torch.zeros(b, n, 1, dtype=torch.bool) if stopped is None else stopped
+    agents = {"state": state, "velocity": vel, "footprint": foot, "goal": goal, "action": action,
+              "arrived": stopped.clone(), "collided": torch.zeros_like(stopped)}
+    data = {"agents": TensorDict(agents, [b, n])}
+    if obstacles is not None:
+        data["obstacles"] = TensorDict({"vertices": obstacles}, [b])
+    return TensorDict(data, [b])
+
+
+def _min_distance(foot, state, obstacles=None):
+    """Smallest shapely distance between any two robots (and robot-obstacle) of world 0."""
+    polys = shapely.polygons(to_world(foot, state)[0].numpy())
+    n = len(polys)
+    d = [shapely.distance(polys[i], polys[j]) for i in range(n) for j in range(i + 1, n)]
+    if obstacles is not None:
+        obs = shapely.polygons(obstacles[0].numpy())
+        d += [shapely.distance(p, o) for p in polys for o in obs]
+    return min(d)
+
+
+def _crowd(seed, n=8):
+    """n random convex robots on a 3 m circle, facing the centre, goals far across."""
+    rng = np.random.default_rng(seed)
+    foot = torch.as_tensor(pad_polygons([random_polygon(rng, avg_radius_range=(0.15, 0.4))
+                                         for _ in range(n)]))[None]
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(-0.1, 0.1, n)
+    xy = 3.0 * np.stack([np.cos(ang), np.sin(ang)], -1)
+    state = torch.as_tensor(np.concatenate([xy, (ang + np.pi)[:, None]], -1))[None]
+    goal = torch.as_tensor(-3 * xy)[None]  # far beyond the centre: nobody parks
+    return foot, state, goal
+
+
+def _drive(guard, foot, state, goal, steps=80, obstacles=None, command=None):
+    """Every robot commands full speed ahead (plus ``command`` turns); returns min distances."""
+    b, n = state.shape[:2]
+    vel = torch.zeros(b, n, 2, dtype=torch.float64)
+    active = torch.ones(b, n, dtype=torch.bool)
+    dists, braked = [], 0
+    for t in range(steps):
+        cmd = torch.stack([torch.full((b, n), LIM.v_max_mps, dtype=torch.float64),
+                           torch.zeros(b, n, dtype=torch.float64) if command is None
+                           else command(t, state)], -1)
+        if guard is not None:
+            td = guard(_td(state, vel, foot, goal, cmd.clone(), obstacles=obstacles))
+            braked += int(td.get(GUARD).sum())
+            cmd = td.get(K.ACTION)
+        u = apply_command_limits(cmd, vel, active, LIM)
+        state, vel = unicycle_step(state, u, LIM.dt_s), u
+        dists.append(_min_distance(foot, state, obstacles))
+    return np.array(dists), braked
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_guard_keeps_a_converging_crowd_apart(seed):
+    """Eight robots drive at full speed at one point. Without the guard they collide (shapely
+    distance 0); with it no pair ever comes closer than the margin."""
+    foot, state, goal = _crowd(seed)
+    bare, _ = _drive(None, foot, state, goal)
+    assert bare.min() == 0.0
+    guard = BrakeGuard(LIM, margin_m=0.02)
+    guarded, braked = _drive(guard, foot, state, goal)
+    assert guarded.min() >= 0.02 - 1e-9
+    assert braked > 0
+
+
+def test_guard_keeps_turning_robots_apart():
+    """Commands that also turn (the sweep of a rotating polygon is checked step by step)."""
+    foot, state, goal = _crowd(3, n=6)
+    turn = lambda t, s: 1.5 * torch.sign(torch.sin(0.3 * t + torch.arange(6.0, dtype=torch.float64)))[None]
+    bare, _ = _drive(None, foot, state, goal, command=turn)
+    assert bare.min() == 0.0
+    guarded, _ = _drive(BrakeGuard(LIM, margin_m=0.05), foot, state, goal, command=turn)
+    assert guarded.min() >= 0.05 - 1e-9
+
+
+def test_guard_stops_before_an_obstacle():
+    foot = torch.as_tensor(pad_polygons([np.array([[0.3, 0.0], [0.0, 0.2], [-0.3, 0.0],
+                                                   [0.0, -0.2]])]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0]]], dtype=torch.float64)
+    wall = torch.tensor([[[[2.0, -1.0], [2.5, -1.0], [2.5, 1.0], [2.0, 1.0]]]], dtype=torch.float64)
+    bare, _ = _drive(None, foot, state, goal, steps=40, obstacles=wall)
+    assert bare.min() == 0.0
+    guarded, braked = _drive(BrakeGuard(LIM, margin_m=0.02), foot, state, goal, steps=40,
+                             obstacles=wall)
+    assert guarded.min() >= 0.02 - 1e-9 and braked > 0
+
+
+def test_guard_leaves_free_robots_bit_for_bit():
+    foot, state, goal = _crowd(4, n=5)
+    state[..., :2] *= 3  # 9 m apart
+    cmd = torch.rand(1, 5, 2, dtype=torch.float64)
+    vel = torch.zeros(1, 5, 2, dtype=torch.float64)
+    td = BrakeGuard(LIM)(_td(state, vel, foot, goal, cmd.clone()))
+    assert torch.equal(td.get(K.ACTION), cmd)
+    assert not td.get(GUARD).any()
+
+
+def test_guard_brakes_only_the_robot_that_would_close_in():
+    """Robot 0 drives at parked robot 1 (its footprint is fixed); robot 2, far away, drives on."""
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [5.0, 5.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[3.0, 0.0], [0.6, 0.0], [9.0, 5.0]]], dtype=torch.float64)
+    cmd = torch.tensor([[[1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+    stopped = torch.tensor([[[False], [True], [False]]])
+    td = BrakeGuard(LIM)(_td(state, vel, foot, goal, cmd.clone(), stopped=stopped))
+    assert td.get(GUARD)[0, :, 0].tolist() == [True, False, False]
+    # The replacement is the first braking step: v 1.0 -> 0.8.
+    assert torch.allclose(td.get(K.ACTION)[0, 0], torch.tensor([0.8, 0.0], dtype=torch.float64))
+    assert torch.equal(td.get(K.ACTION)[0, 2], cmd[0, 2])
+
+
+def test_guard_lets_a_robot_drive_into_its_goal_next_to_a_parked_one():
+    """A robot that will stand inside its goal region stops there (the env parks it): its
+    frozen footprint is what the guard checks, not a braking path through the parked robot."""
+    sq = np.array([[0.1, -0.1], [0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    # Going on and braking would take robot 0 0.4 m ahead, 0.05 m into robot 1.
+    state = torch.tensor([[[0.3, 0.0, 0.0], [0.75, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    cmd = vel.clone()
+    stopped = torch.tensor([[[False], [True]]])
+    guard = BrakeGuard(LIM, goal_tolerance_m=0.3)
+    near_goal = torch.tensor([[[0.45, 0.0], [0.75, 0.0]]], dtype=torch.float64)
+    assert not guard(_td(state, vel, foot, near_goal, cmd.clone(), stopped)).get(GUARD).any()
+    far_goal = torch.tensor([[[3.0, 0.0], [0.75, 0.0]]], dtype=torch.float64)
+    assert guard(_td(state, vel, foot, far_goal, cmd.clone(), stopped)).get(GUARD)[0, 0, 0]
+
+
+def test_guard_rejects_bad_input():
+    with pytest.raises(ValueError, match="margin_m=-0.1"):
+        BrakeGuard(LIM, margin_m=-0.1)
+    with pytest.raises(ValueError, match="guard_margin_m=-1"):
+        Formulation(guard_margin_m=-1)
+    foot, state, goal = _crowd(0, n=3)
+    td = _td(state, torch.zeros(1, 3, 2, dtype=torch.float64), foot, goal,
+             torch.zeros(1, 3, 2, dtype=torch.float64))
+    flat = td["agents"].reshape(-1)
+    with pytest.raises(ValueError, match=r"expected \(B, N, 3\)"):
+        BrakeGuard(LIM)(TensorDict({"agents": flat}, [3]))
+
+
+def test_guard_is_a_stage_of_every_mpc_controller_by_default_and_off_in_the_literal_reading():
+    for name in ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc"):
+        stages = [type(m).__name__ for m in make_controller(name).module]
+        assert stages[-1] == "BrakeGuard", (name, stages)
+        literal = [type(m).__name__ for m in make_controller(name, formulation="literal").module]
+        assert "BrakeGuard" not in literal
+        off = [type(m).__name__ for m in make_controller(name, guard=False).module]
+        assert "BrakeGuard" not in off
