@@ -81,7 +81,8 @@ def run(mode: str, args) -> dict:
            "collect_s": med("collect"), "ppo_s": med("ppo"), "frames": rows[0]["frames"], "total": total}
     if mode == "sync":
         out["mpc_s"], out["net_s"] = med("MPC solve"), med("policy net")
-        out["env_s"] = out["collect_s"] - out["mpc_s"] - out["net_s"]
+        out["guard_s"] = med("guard") if any("guard" in r for r in rows) else 0.0
+        out["env_s"] = out["collect_s"] - out["mpc_s"] - out["net_s"] - out["guard_s"]
     return out
 
 
@@ -98,11 +99,11 @@ def main(argv=None):
     results = [run(m, args) for m in args.modes]
     print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector, median of "
           f"{args.batches} batches\n")
-    print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | policy net s | env (GSF+step) s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
-        extra = (f"{r['mpc_s']:.3f} | {r['net_s']:.3f} | {r['env_s']:.3f}" if "mpc_s" in r
-                 else "— | — | —")
+        extra = (f"{r['mpc_s']:.3f} | {r['guard_s']:.3f} | {r['net_s']:.3f} | {r['env_s']:.3f}"
+                 if "mpc_s" in r else "— | — | — | —")
         print(f"| {r['mode']} | {r['frames']} | {r['fps']:.0f} | {r['collect_s']:.3f} | "
               f"{r['ppo_s']:.3f} | {extra} |")
     if len(results) == 2:

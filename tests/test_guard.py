@@ -173,3 +173,31 @@ def test_guard_is_a_stage_of_every_mpc_controller_by_default_and_off_in_the_lite
         assert "BrakeGuard" not in literal
         off = [type(m).__name__ for m in make_controller(name, guard=False).module]
         assert "BrakeGuard" not in off
+
+
+def test_noise_perturbation_shows_the_guard_the_shifted_neighbours():
+    """The guard reads raw neighbour states, so under the noise perturbation it sees them shifted
+    as the MPC's GSFs do (SPEC §7), not the true positions."""
+    from srl_mpc_tensordict.envs.perturbations import NoisyNeighbourStates, make_perturbation
+
+    ctrl, _ = make_perturbation("noise", 0.1, make_controller("manual_mpc"))
+    last = ctrl.module[-1]
+    assert isinstance(last, NoisyNeighbourStates) and isinstance(last.module, BrakeGuard)
+    # The shifted copies change what the guard decides: a robot that is clear by 0.15 m is not
+    # clear once its neighbour is drawn closer in some copies.
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.85, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0], [0.85, 0.0]]], dtype=torch.float64)
+    stopped = torch.tensor([[[False], [True]]])
+    exact = BrakeGuard(LIM)(_td(state, vel, foot, goal, vel.clone(), stopped)).get(K.ACTION)
+    assert torch.equal(exact, vel)  # 0.15 m clear after going on and braking
+    noisy = NoisyNeighbourStates(BrakeGuard(LIM), sigma_m=0.3, seed=0)
+    braked = 0
+    for step in range(20):
+        td = _td(state, vel, foot, goal, vel.clone(), stopped)
+        td.set("episode", torch.zeros(1, dtype=torch.long))
+        td.set("step", torch.full((1,), step, dtype=torch.long))
+        braked += int(not torch.equal(noisy(td).get(K.ACTION)[0, 0], vel[0, 0]))
+    assert 0 < braked < 20
