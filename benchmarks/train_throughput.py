@@ -37,7 +37,8 @@ def run(mode: str, args) -> dict:
     from srl_mpc_tensordict.training.ppo import PPOModule
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1)
+    off = {k: False for k in ("detour", "guard") if getattr(args, f"no_{k}")}
+    cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1, **off)
     module = PPOModule(cfg)
     bucket: dict[str, float] = {}
     if mode == "sync":
@@ -92,13 +93,17 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--modes", nargs="+", default=["sync", "multisync"])
+    p.add_argument("--no-detour", action="store_true", help="train env without Formulation.detour")
+    p.add_argument("--no-guard", action="store_true", help="pipeline without Formulation.guard")
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
     results = [run(m, args) for m in args.modes]
+    off = [k for k in ("detour", "guard") if getattr(args, f"no_{k}")]
     print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector, median of "
-          f"{args.batches} batches\n")
+          f"{args.batches} batches, default formulation"
+          f"{' without ' + ' and '.join(off) if off else ''}\n")
     print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
