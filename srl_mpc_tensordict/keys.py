@@ -34,6 +34,7 @@ ACTION = (AGENTS, "action")  # (2,) v [m/s], omega [rad/s]
 PLAN_STATES = (AGENTS, "plan", "states")  # (T+1, 3)
 PLAN_CONTROLS = (AGENTS, "plan", "controls")  # (T, 2)
 MPC_STATUS = (AGENTS, "mpc_status")  # (1,) int64: 0 ok, 1 fallback (solver failure / non-finite)
+GUARD = (AGENTS, "guard")  # (1,) bool: the braking guard replaced the MPC's command (ours)
 
 REWARD = (AGENTS, "reward")
 DONE = (AGENTS, "done")

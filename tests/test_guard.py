@@ -199,5 +199,90 @@ def test_noise_perturbation_shows_the_guard_the_shifted_neighbours():
         td = _td(state, vel, foot, goal, vel.clone(), stopped)
         td.set("episode", torch.zeros(1, dtype=torch.long))
         td.set("step", torch.full((1,), step, dtype=torch.long))
-        braked += int(not torch.equal(noisy(td).get(K.ACTION)[0, 0], vel[0, 0]))
+        out = noisy(td)
+        hit = not torch.equal(out.get(K.ACTION)[0, 0], vel[0, 0])
+        assert bool(out.get(GUARD)[0, 0, 0]) == hit  # the flag comes back with the action
+        braked += int(hit)
     assert 0 < braked < 20
+
+
+def test_delay_compensation_runs_the_guard_from_the_predicted_state_and_queues_its_command():
+    """With --compensate-delay the guard sits inside DelayCompensatedMPC: it checks the command
+    from where the robot will be when the command is applied, and the FIFO holds the guarded
+    command (what the env's ActionDelay will apply), not the MPC's."""
+    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+
+    comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
+    stage = comp.module[-1]
+    assert isinstance(stage, DelayCompensatedMPC)
+    assert [type(m).__name__ for m in stage.mpc.module] == ["SRLMPCModule", "BrakeGuard"]
+    plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
+    assert type(plain.module[-1]).__name__ == "BrakeGuard"  # uncompensated: unchanged
+
+    # Robot 0 drives at a parked robot 1. Now it is 0.15 m clear after going on and braking; the
+    # two queued full-speed commands bring it 0.2 m closer first, so the guard must brake.
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.85, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0], [0.85, 0.0]]], dtype=torch.float64)
+    stopped = torch.tensor([[[False], [True]]])
+
+    class Go(torch.nn.Module):  # stands in for the MPC: full speed ahead
+        def forward(self, state):
+            return torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+
+    assert not BrakeGuard(LIM)(_td(state, vel, foot, goal, vel.clone(), stopped)).get(GUARD).any()
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    wrapped = DelayCompensatedMPC(TensorDictSequential(TensorDictModule(
+        Go(), in_keys=[K.STATE], out_keys=[K.ACTION]), BrakeGuard(LIM)), 2, limits=LIM)
+    wrapped._queue = torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]] * 2, dtype=torch.float64)
+    td = wrapped(_td(state, vel, foot, goal, vel.clone(), stopped))
+    assert td.get(GUARD)[0, 0, 0]
+    assert torch.equal(wrapped._queue[-1], td.get(K.ACTION))
+    assert torch.equal(td.get(K.STATE), state)  # the caller's state is restored
+
+
+def test_guard_decides_each_world_alone():
+    """Two worlds in one batch get the same commands as each world run alone (world indexing
+    of the (pair, step) entries), from moving and reversing starts."""
+    worlds = []
+    for seed in (5, 6):
+        foot, state, goal = _crowd(seed, n=6)
+        state[..., :2] *= 0.25  # 0.75 m circle: neighbours close
+        vel = torch.as_tensor(np.random.default_rng(seed).uniform([-0.5, -1.5], [1.5, 1.5], (1, 6, 2)))
+        cmd = apply_command_limits(torch.full((1, 6, 2), 1.5, dtype=torch.float64), vel,
+                                   torch.ones(1, 6, dtype=torch.bool), LIM)
+        worlds.append((state, vel, foot, goal, cmd))
+    v = max(w[2].shape[-2] for w in worlds)  # pad footprints to one vertex count
+    worlds = [(w[0], w[1], torch.cat([w[2], w[2][..., -1:, :].expand(1, 6, v - w[2].shape[-2], 2)],
+                                     -2), *w[3:]) for w in worlds]
+    guard = BrakeGuard(LIM)
+    alone = [guard(_td(*w[:4], w[4].clone())).get(K.ACTION) for w in worlds]
+    both = guard(_td(*[torch.cat([w[i] for w in worlds]) for i in range(5)])).get(K.ACTION)
+    assert torch.equal(both, torch.cat(alone))
+    assert any(not torch.equal(a, w[4]) for a, w in zip(alone, worlds))  # the guard acted
+
+
+def test_guard_in_the_env_removes_the_literal_readings_collisions():
+    """Inside PolygonCrowdEnv (float32 observations, parking, the env's collision check): the
+    literal reading collides in these episodes; with the guard nobody does."""
+    from srl_mpc_tensordict.envs import make_env
+    from srl_mpc_tensordict.evaluation.runner import run_episodes
+
+    out = {}
+    for guard in (False, True):
+        ctrl = make_controller("manual_mpc", formulation="literal", guard=guard)
+        env = make_env("random_polygon", n_robots=15, num_envs=2, seed=3, **ctrl.env_kwargs())
+        recs, _, _ = run_episodes(ctrl, env, [0, 1], max_steps=120)
+        out[guard] = sum(r["collided"] for r in recs)
+    assert out[False] > 0 and out[True] == 0, out
+
+
+def test_evaluate_refuses_a_guard_that_predicts_other_limits():
+    from srl_mpc_tensordict.evaluation import evaluate
+
+    ctrl = make_controller("manual_mpc", limits=RobotLimits(v_max_mps=1.0))
+    with pytest.raises(ValueError, match="limits="):
+        evaluate(ctrl, n_robots=3, episodes=1)

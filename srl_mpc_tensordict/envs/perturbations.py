@@ -154,7 +154,8 @@ class NoisyNeighbourStates(TensorDictModuleBase):
     translated by ε_bij (its own state exact): the wrapped module runs once on a batch of B·N
     worlds ``(B·N, N, ...)`` and robot i's ``("agents","action")`` is taken from copy (b, i).
     Noise draws are keyed by the root ``"episode"`` and ``"step"`` entries ``(B,)`` the env writes.
-    Only the action is written back; the module's other outputs refer to the copies.
+    Only the action (and a ``BrakeGuard``'s ``("agents","guard")`` flag) is written back; the
+    module's other outputs refer to the copies.
 
     Args:
         module: stage reading ``("agents", *)`` entries ``(B, N, ...)`` (and optionally
@@ -168,7 +169,7 @@ class NoisyNeighbourStates(TensorDictModuleBase):
         self.module = module
         self.model = NeighbourPositionNoise(sigma_m, seed)
         self.in_keys = list(dict.fromkeys([*module.in_keys, "episode", "step"]))
-        self.out_keys = [K.ACTION]
+        self.out_keys = [K.ACTION] + [K.GUARD] * (K.GUARD in _keys(module, "out_keys"))
 
     def reset(self):
         if hasattr(self.module, "reset"):
@@ -202,9 +203,12 @@ class NoisyNeighbourStates(TensorDictModuleBase):
         if K.OBSTACLE_VERTICES in tensordict.keys(True):
             copies.set(K.OBSTACLE_VERTICES,
                        tensordict.get(K.OBSTACLE_VERTICES).repeat_interleave(n, 0))
-        action = self.module(copies).get(K.ACTION).reshape(b, n, n, 2)
+        out = self.module(copies)
         ar = torch.arange(n)
-        tensordict.set(K.ACTION, action[:, ar, ar])
+        for key in (K.ACTION, K.GUARD):  # the guard's flag too, where the stage is a BrakeGuard
+            if key in out.keys(True):
+                x = out.get(key)
+                tensordict.set(key, x.reshape(b, n, n, *x.shape[2:])[:, ar, ar])
         return tensordict
 
 
@@ -394,10 +398,42 @@ def _reads_raw_neighbours(module) -> bool:
             and not ins & {K.GSF_NEIGHBOR, K.GSF_DIRECTION, K.GSF_DISTANCE, K.OBS_GSF})
 
 
+class _GuardedMPC(TensorDictSequential):
+    """An MPC stage and the ``BrakeGuard`` behind it as one stage, so that
+    :class:`DelayCompensatedMPC` runs both from the predicted state and queues the command the
+    robot really applies (the guarded one)."""
+
+    def __init__(self, mpc: TensorDictModuleBase, guard: TensorDictModuleBase):
+        super().__init__(mpc, guard)
+        self.limits = mpc.limits
+
+
+def _merge_guard(module: nn.Module) -> nn.Module:
+    """A copy of a controller sequence with each (MPC stage, BrakeGuard) pair as a
+    :class:`_GuardedMPC` (the module itself where there is none)."""
+    from ..modules.guard import BrakeGuard
+
+    if not isinstance(module, TensorDictSequential) or isinstance(module.module, nn.ModuleDict):
+        return module
+    children, out = list(module.module), []
+    for m in children:
+        if isinstance(m, BrakeGuard) and out and _is_mpc_stage(out[-1]):
+            out[-1] = _GuardedMPC(out[-1], m)
+        else:
+            out.append(m)
+    if len(out) == len(children):
+        return module
+    new = copy.copy(module)
+    new._modules = dict(module._modules)
+    new.module = nn.ModuleList(out)
+    return new
+
+
 def _wrap_stages(module: nn.Module, match, wrap) -> tuple[nn.Module, int]:
     """A copy of ``module`` with every stage where ``match(stage)`` replaced by ``wrap(stage)``
-    (sequences are copied along the path, other modules shared); returns (module, count)."""
-    if not isinstance(module, TensorDictSequential):
+    (sequences are copied along the path, other modules shared; a :class:`_GuardedMPC` is one
+    stage); returns (module, count)."""
+    if not isinstance(module, TensorDictSequential) or isinstance(module, _GuardedMPC):
         return (wrap(module), 1) if match(module) else (module, 0)
     children = module.module
     if isinstance(children, nn.ModuleDict):
@@ -437,8 +473,9 @@ def make_perturbation(name: str, level, controller, seed: int = 0, compensate: b
         level: σ ≥ 0 or integer K ≥ 0; 0 gives exactly the unperturbed run.
         controller: the controller (a tensordict module writing ``("agents","action")``).
         seed: seed of the perturbation's random draws (noise).
-        compensate: ``"action_delay"`` only: wrap the MPC stage in :class:`DelayCompensatedMPC`
-            (ours; False = the paper's protocol, the MPC ignores the delay).
+        compensate: ``"action_delay"`` only: wrap the MPC stage, with the ``BrakeGuard`` behind
+            it if there is one, in :class:`DelayCompensatedMPC` (ours; False = the paper's
+            protocol, the MPC ignores the delay).
 
     Returns:
         ``(controller, transforms)``: the controller to run (a copy with its MPC stage wrapped for
@@ -460,7 +497,9 @@ def make_perturbation(name: str, level, controller, seed: int = 0, compensate: b
         return controller, [PerceptionNoise(level, seed)]
     if name == "action_delay":
         if compensate and level > 0:
-            controller, count = _wrap_stages(controller, _is_mpc_stage,
+            # The guard goes inside the compensation: it checks the command from the predicted
+            # state, and the FIFO holds what the robot will apply.
+            controller, count = _wrap_stages(_merge_guard(controller), _is_mpc_stage,
                                              lambda m: DelayCompensatedMPC(m, level))
             if not count:
                 label = getattr(controller, "name", type(controller).__name__)

@@ -56,6 +56,22 @@ def summarize(records: list[dict], controller: str, scenario: str, robots: int, 
     }
 
 
+def check_guard_matches_env(controller, env) -> None:
+    """Raise if a ``BrakeGuard`` in ``controller`` predicts with other limits or another arrival
+    radius than ``env`` applies (its no-contact argument rests on predicting the env exactly)."""
+    from ..modules.guard import BrakeGuard
+
+    for m in controller.modules() if hasattr(controller, "modules") else []:
+        if not isinstance(m, BrakeGuard):
+            continue
+        if m.limits != env.limits:
+            raise ValueError(f"BrakeGuard: limits={m.limits} differ from the env's "
+                             f"limits={env.limits}; build the controller with limits=env.limits")
+        if m.goal_tolerance_m != env.world.goal_tolerance_m:
+            raise ValueError(f"BrakeGuard: goal_tolerance_m={m.goal_tolerance_m} differs from the "
+                             f"env's world.goal_tolerance_m={env.world.goal_tolerance_m}")
+
+
 def run_episodes(controller, env, episodes: list[int], record: set[int] = frozenset(),
                  progress=None, max_steps: int | None = None, callback=None):
     """Run the given episode indices on ``env`` in chunks of ``num_envs`` worlds.
@@ -182,6 +198,7 @@ def evaluate(
                                                    compensate=compensate_delay)
     env = make_env(scenario, n_robots=n_robots, num_envs=num_envs, seed=seed,
                    transforms=transforms, **kwargs)
+    check_guard_matches_env(controller, env.base_env)
     bar = None
     if progress:
         from tqdm.auto import tqdm

@@ -21,8 +21,11 @@ Why this is safe: both robots of a pair either keep their command (A vs A: check
 is a tail of a pair checked at t). By induction no two robots come closer than ``margin_m`` at the
 control instants, as long as the first state had the brake-now trajectories apart; where it had not
 (a spawn too close, a perturbed command), the guard still brakes every robot that would close in.
-The guarantee holds for the env's model (unicycle, Δt steps, collisions checked at the steps); it
-does not cover a command the env changes after the guard (action delay).
+The guarantee holds for the env's model (unicycle, Δt steps, collisions checked at the steps,
+the same limits and arrival radius: ``evaluate`` checks that). It does not cover a command the env
+changes after the guard (uncompensated action delay; with ``compensate=True`` the guard runs
+inside ``DelayCompensatedMPC``), training respawns, or a robot that ends a step within float
+rounding of the arrival radius (the guard's "it parks here" and the env's can then disagree).
 
 Geometry: bounding discs in torch select the (pair, step) entries that can be within the margin;
 shapely measures those exactly (``shapely.distance`` of the footprints at both poses).
@@ -42,7 +45,7 @@ from .. import keys as K
 from ..config import RobotLimits
 from ..geometry.polygon import to_world
 
-GUARD = (K.AGENTS, "guard")  # (1,) bool: the guard replaced the command by braking
+GUARD = K.GUARD  # (1,) bool: the guard replaced the command by braking
 
 
 def _brake_step(u: torch.Tensor, limits: RobotLimits) -> torch.Tensor:
@@ -100,9 +103,10 @@ class BrakeGuard(TensorDictModuleBase):
         self.margin_m = float(margin_m)
         self.goal_tolerance_m = float(goal_tolerance_m)
         lim = self.limits
-        # Steps until any applied control has braked to (0, 0).
-        self.n_steps = 1 + max(math.ceil(max(lim.v_max_mps, -lim.v_min_mps) / lim.dv_max_mps),
-                               math.ceil(lim.w_max_radps / lim.dw_max_radps))
+        # Steps that can move: the command, then braking until (0, 0); from the fastest control
+        # the last moving step is the one before v reaches 0 (8 steps with the default limits).
+        self.n_steps = max(math.ceil(max(lim.v_max_mps, -lim.v_min_mps) / lim.dv_max_mps),
+                           math.ceil(lim.w_max_radps / lim.dw_max_radps))
 
     # ------------------------------------------------------------------ prediction
     def _rollout(self, s0, u0, goal, stopped) -> torch.Tensor:
@@ -121,29 +125,33 @@ class BrakeGuard(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from ..envs.crowd_env import apply_command_limits
 
-        # The geometry needs no gradient; a kept command keeps its own (the MPC's) graph.
-        state = tensordict.get(K.STATE).detach().to(torch.float64)
+        # The geometry needs no gradient and runs on the CPU (shapely); a kept command keeps its
+        # own (the MPC's) graph and device.
+        state = tensordict.get(K.STATE).detach().cpu().to(torch.float64)
         if state.dim() != 3 or state.shape[-1] != 3:
             raise ValueError(f"BrakeGuard: {K.STATE} has shape {tuple(state.shape)}; expected "
                              "(B, N, 3), one world per row")
         b, n = state.shape[:2]
-        vel = torch.nan_to_num(tensordict.get(K.VELOCITY).detach().to(torch.float64))
-        foot = tensordict.get(K.FOOTPRINT).detach().to(torch.float64)
-        goal = tensordict.get(K.GOAL).detach().to(torch.float64)
+        vel = torch.nan_to_num(tensordict.get(K.VELOCITY).detach().cpu().to(torch.float64))
+        foot = tensordict.get(K.FOOTPRINT).detach().cpu().to(torch.float64)
+        goal = tensordict.get(K.GOAL).detach().cpu().to(torch.float64)
         action = tensordict.get(K.ACTION)
-        cmd = torch.nan_to_num(action.to(torch.float64))
-        stopped = (tensordict.get(K.ARRIVED).reshape(b, n) | tensordict.get(K.COLLIDED).reshape(b, n))
+        # A non-finite command is predicted as 0 but passed on unchanged, so the env still
+        # raises on it.
+        cmd = torch.nan_to_num(action.detach().cpu().to(torch.float64))
+        stopped = (tensordict.get(K.ARRIVED).reshape(b, n) | tensordict.get(K.COLLIDED).reshape(b, n)).cpu()
         active = ~stopped
         lim = self.limits
 
-        go = apply_command_limits(cmd.detach(), vel, active, lim)
+        go = apply_command_limits(cmd, vel, active, lim)
         brake = torch.where(active[..., None], _brake_step(vel, lim), torch.zeros_like(vel))
         traj_go = self._rollout(state, go, goal, stopped)  # (B, N, L, 3)
         traj_brake = self._rollout(state, brake, goal, stopped)
         unsafe = self._unsafe(tensordict, foot, traj_go, traj_brake, active)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
-        out = torch.where(unsafe[..., None], brake, cmd).to(action.dtype)
+        unsafe = unsafe.to(action.device)
+        out = torch.where(unsafe[..., None], brake.to(action), action)
         tensordict.set(K.ACTION, out)
         tensordict.set(GUARD, unsafe[..., None])
         if unsafe.any() and K.PLAN_CONTROLS in tensordict.keys(True):
@@ -155,8 +163,8 @@ class BrakeGuard(TensorDictModuleBase):
 
         plan_u = td.get(K.PLAN_CONTROLS)
         T = plan_u.shape[-2]
-        bu = brake_controls(vel, self.limits, T)
-        bs = unicycle_rollout(state, bu, self.limits.dt_s)
+        bu = brake_controls(vel, self.limits, T).to(plan_u.device)
+        bs = unicycle_rollout(state, bu.cpu(), self.limits.dt_s).to(plan_u.device)
         m = unsafe[..., None, None]
         td.set(K.PLAN_CONTROLS, torch.where(m, bu.to(plan_u.dtype), plan_u))
         if K.PLAN_STATES in td.keys(True):
@@ -171,11 +179,11 @@ class BrakeGuard(TensorDictModuleBase):
         # Bounding disc of each footprint about its reference point.
         r = foot.norm(dim=-1).amax(-1)  # (B, N)
         unsafe = torch.zeros(b, n, dtype=torch.bool)
-        others = [traj_go, traj_brake]
-        # Robot-robot entries (b, i, j, k, which) whose discs come within the margin.
+        # Robot-robot entries (b, i, j, k) of A_i against A_j, then against B_j, whose bounding
+        # discs come within the margin; only those go to shapely.
         pos_go = traj_go[..., :2]  # (B, N, L, 2)
         cand = []
-        for w, tr in enumerate(others):
+        for tr in (traj_go, traj_brake):
             d = (pos_go[:, :, None] - tr[:, None, :, :, :2]).norm(dim=-1)  # (B, N, N, L)
             near = d - r[:, :, None, None] - r[:, None, :, None] <= m
             near &= active[:, :, None, None]
@@ -192,7 +200,7 @@ class BrakeGuard(TensorDictModuleBase):
             shapes.append((wa, wb))
         obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
-            ov = obstacles.detach().to(torch.float64)  # (B, M, W, 2)
+            ov = obstacles.detach().cpu().to(torch.float64)  # (B, M, W, 2)
             oc = ov.mean(-2)
             orad = (ov - oc[..., None, :]).norm(dim=-1).amax(-1)  # (B, M)
             d = (pos_go[:, :, None] - oc[:, None, :, None]).norm(dim=-1)  # (B, N, M, L)

@@ -178,8 +178,10 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                  solver_args: dict | None = None, **formulation_fields):
     """The ``srl_mpc`` controller from a checkpoint (default: the shipped policy).
 
-    ``formulation`` None uses the formulation the policy was trained with (stored in the
-    checkpoint); a preset name or :class:`Formulation` overrides it, as do single fields.
+    ``formulation`` None uses the formulation stored in the checkpoint: what the policy was
+    trained with, plus any later fields its file names (the shipped file names ``detour`` and
+    ``guard`` on although its weights were trained without them; ``summary["formulation_note"]``
+    says so). A preset name or :class:`Formulation` overrides it, as do single fields.
     """
     ckpt = read_policy_checkpoint(checkpoint)
     if isinstance(formulation, Formulation):
