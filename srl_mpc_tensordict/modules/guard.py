@@ -89,12 +89,11 @@ class BrakeGuard(TensorDictModuleBase):
             return []
         return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m)]
 
-    in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
-    out_keys = [K.ACTION, GUARD]
-
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3):
         super().__init__()
+        self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
+        self.out_keys = [K.ACTION, GUARD]
         if not margin_m >= 0:
             raise ValueError(f"BrakeGuard: margin_m={margin_m} must be >= 0")
         if not goal_tolerance_m >= 0:
@@ -174,7 +173,7 @@ class BrakeGuard(TensorDictModuleBase):
     # ------------------------------------------------------------------ geometry
     def _unsafe(self, td, foot, traj_go, traj_brake, active) -> torch.Tensor:
         """(B, N) bool: A_i comes within the margin of A_j, B_j or an obstacle at some step."""
-        b, n, L = traj_go.shape[:3]
+        b, n = traj_go.shape[:2]
         m = self.margin_m
         # Bounding disc of each footprint about its reference point.
         r = foot.norm(dim=-1).amax(-1)  # (B, N)
