@@ -53,6 +53,17 @@ def _crowd(seed, n=8):
     return foot, state, goal
 
 
+def _approach():
+    """Robot 0 (0.4 m square) at 1 m/s towards parked robot 1, 0.45 m between them: after going
+    on and braking (0.3 m) it is 0.15 m clear."""
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.85, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0], [0.85, 0.0]]], dtype=torch.float64)
+    return state, vel, foot, goal, torch.tensor([[[False], [True]]])
+
+
 def _drive(guard, foot, state, goal, steps=80, obstacles=None, command=None):
     """Every robot commands full speed ahead (plus ``command`` turns); returns min distances."""
     b, n = state.shape[:2]
@@ -185,12 +196,7 @@ def test_noise_perturbation_shows_the_guard_the_shifted_neighbours():
     assert isinstance(last, NoisyNeighbourStates) and isinstance(last.module, BrakeGuard)
     # The shifted copies change what the guard decides: a robot that is clear by 0.15 m is not
     # clear once its neighbour is drawn closer in some copies.
-    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
-    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
-    state = torch.tensor([[[0.0, 0.0, 0.0], [0.85, 0.0, 0.0]]], dtype=torch.float64)
-    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
-    goal = torch.tensor([[[5.0, 0.0], [0.85, 0.0]]], dtype=torch.float64)
-    stopped = torch.tensor([[[False], [True]]])
+    state, vel, foot, goal, stopped = _approach()
     exact = BrakeGuard(LIM)(_td(state, vel, foot, goal, vel.clone(), stopped)).get(K.ACTION)
     assert torch.equal(exact, vel)  # 0.15 m clear after going on and braking
     noisy = NoisyNeighbourStates(BrakeGuard(LIM), sigma_m=0.3, seed=0)
@@ -221,12 +227,7 @@ def test_delay_compensation_runs_the_guard_from_the_predicted_state_and_queues_i
 
     # Robot 0 drives at a parked robot 1. Now it is 0.15 m clear after going on and braking; the
     # two queued full-speed commands bring it 0.2 m closer first, so the guard must brake.
-    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
-    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
-    state = torch.tensor([[[0.0, 0.0, 0.0], [0.85, 0.0, 0.0]]], dtype=torch.float64)
-    vel = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
-    goal = torch.tensor([[[5.0, 0.0], [0.85, 0.0]]], dtype=torch.float64)
-    stopped = torch.tensor([[[False], [True]]])
+    state, vel, foot, goal, stopped = _approach()
 
     class Go(torch.nn.Module):  # stands in for the MPC: full speed ahead
         def forward(self, state):
