@@ -88,6 +88,13 @@ class ParkedDetour:
             length.append(np.full(src[-1].size, np.hypot(dx, dy) * self.cell))
         self._src, self._dst = np.concatenate(src), np.concatenate(dst)
         self._len = np.concatenate(length)
+        # One CSR structure for every grid graph: built once with the edge ids as data, so that a
+        # graph is its weights put in that order (the same matrix scipy's COO → CSR gives, without
+        # the sort on every re-plan).
+        m = self.size * self.size
+        tpl = csr_matrix((np.arange(1.0, 2 * self._src.size + 1),
+                          (np.r_[self._src, self._dst], np.r_[self._dst, self._src])), shape=(m, m))
+        self._csr = (tpl.indices, tpl.indptr, tpl.data.astype(np.int64) - 1)
         self.reset()
 
     def reset(self, worlds=None) -> None:
@@ -135,8 +142,8 @@ class ParkedDetour:
         cost = np.where(self._clear[bi] < thr, self.penalty, 1.0).ravel()
         w = self._len * 0.5 * (cost[self._src] + cost[self._dst])
         m = self.size * self.size
-        graph = csr_matrix((np.r_[w, w], (np.r_[self._src, self._dst], np.r_[self._dst, self._src])),
-                           shape=(m, m))
+        indices, indptr, order = self._csr
+        graph = csr_matrix((np.r_[w, w][order], indices, indptr), shape=(m, m))
         self._fields[key] = (self._key[bi], graph)
         return graph
 
