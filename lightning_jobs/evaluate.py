@@ -70,6 +70,10 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+# --no-<feature> flags: the Formulation field each switches off, and the cell-name suffix.
+FEATURES_OFF = {"no_detour": ("detour", "_nodetour"), "no_guard": ("guard", "_noguard")}
+
+
 def fixed_params(args: dict) -> dict:
     """The ``--w-p/--w-u/--d-safe`` overrides given, as ``make_controller`` keywords."""
     return {k: args[k] for k in ("w_p", "w_u", "d_safe") if args.get(k) is not None}
@@ -81,11 +85,8 @@ def label(args: dict, name: str) -> str:
     ``--no-guard``."""
     from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
 
-    mpc = name in MPC_CONTROLLERS
-    if args.get("no_detour") and mpc:
-        name += "_nodetour"
-    if args.get("no_guard") and mpc:
-        name += "_noguard"
+    if name in MPC_CONTROLLERS:
+        name += "".join(suffix for flag, (_, suffix) in FEATURES_OFF.items() if args.get(flag))
     lam = fixed_params(args)
     if not lam:
         return name
@@ -110,10 +111,8 @@ def run_cell(args: dict, name: str, n: int):
     if name == "srl_mpc" and args.get("checkpoint"):
         kw["checkpoint"] = args["checkpoint"]
     kw.update(fixed_params(args))
-    if args.get("no_detour") and name in MPC_CONTROLLERS:
-        kw["detour"] = False
-    if args.get("no_guard") and name in MPC_CONTROLLERS:
-        kw["guard"] = False
+    if name in MPC_CONTROLLERS:
+        kw.update({field: False for flag, (field, _) in FEATURES_OFF.items() if args.get(flag)})
     t0 = time.time()
     res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),
