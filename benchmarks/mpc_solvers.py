@@ -67,12 +67,17 @@ def main():
     warnings.simplefilter("ignore")
     f = Formulation()
     td = instances(max(args.batches))
-    variants = {name: SRLMPCModule(f, solver=name) for name in SOLVERS}
-    variants["scs (mode=dense)"] = SRLMPCModule(f, solver="scs", solver_args={"mode": "dense"})
+    layer = {"rollout_solver": "layer"}  # the named backend solves the no-grad calls too
+    variants = {name: SRLMPCModule(f, solver=name, **layer) for name in SOLVERS}
+    # DAQP solves the no-grad calls (fwd); the fwd+bwd column is the default layer's (moreau).
+    variants["daqp (fwd; bwd = moreau)"] = SRLMPCModule(f, rollout_solver="daqp")
+    variants["scs (mode=dense)"] = SRLMPCModule(f, solver="scs", solver_args={"mode": "dense"},
+                                                **layer)
     variants["clarabel (mode=dense)"] = SRLMPCModule(f, solver="clarabel",
-                                                     solver_args={"mode": "dense"})
+                                                     solver_args={"mode": "dense"}, **layer)
     for name in SOLVERS:
-        variants[f"{name} (full 25x10 cost)"] = SRLMPCModule(f, solver=name, cost_factor="full")
+        variants[f"{name} (full 25x10 cost)"] = SRLMPCModule(f, solver=name, cost_factor="full",
+                                                             **layer)
     for mod in variants.values():  # warm-up: first calls set up solver structures
         time_module(mod, td, 2, 1)
     print(f"torch threads = {torch.get_num_threads()}, repeats = {args.repeats}, per-problem ms "

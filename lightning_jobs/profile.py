@@ -2,13 +2,14 @@
 """Per-robot per-step controller time, the paper's Table compute_cost, split from the env's GSF work.
 
     python lightning_jobs/profile.py --controllers manual_mpc srl_mpc orca avocado vo_polytope \
-        --robots 10 15 20 25 --num-envs 1 16 --solvers scs clarabel moreau --out outputs/profile
+        --robots 10 15 20 25 --num-envs 1 16 --solvers scs clarabel moreau daqp --out outputs/profile
 
-For every controller (and, for the MPC controllers, every ``--solvers`` backend), N and world
+For every controller (and, for the MPC controllers, every ``--solvers`` backend: a cvxpylayers
+backend solving every call, or ``daqp``, the default no-grad solver), N and world
 count B, the job runs ``--episodes`` × ``--steps`` control cycles of ``random_polygon`` worlds
 (episode e of cell B uses worlds e·B .. e·B + B − 1 of ``--seed``) and times, per control cycle:
 
-* ``ctrl``: the controller call (MPC: QP data + batched cvxpylayers solve; policy forward for
+* ``ctrl``: the controller call (MPC: QP data + solve; policy forward for
   ``srl_mpc``; the velocity-obstacle planners for the baselines);
 * ``obs``: the env's observation (``PolygonCrowdEnv._observe``: nominal trajectories, GSFs and the
   reference, i.e. what the MPC needs besides the solve); ``gsf``: the GSF part of it alone
@@ -79,7 +80,7 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 def parse_args(argv=None):
-    from srl_mpc_tensordict.modules.mpc import DEFAULT_SOLVER, SOLVERS
+    from srl_mpc_tensordict.modules.mpc import DEFAULT_ROLLOUT_SOLVER, SOLVERS
 
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,9 +93,11 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=3, help="episodes (world batches) per cell")
     p.add_argument("--steps", type=int, default=50, help="timed control cycles per episode")
     p.add_argument("--seed", type=int, default=100)
-    p.add_argument("--solvers", nargs="+", default=[DEFAULT_SOLVER],
-                   choices=[*SOLVERS, "all"],
-                   help="MPC backends to time ('all' = every backend of modules/mpc.py SOLVERS)")
+    p.add_argument("--solvers", nargs="+", default=[DEFAULT_ROLLOUT_SOLVER],
+                   choices=[*SOLVERS, "daqp", "all"],
+                   help="MPC solvers to time: a cvxpylayers backend of modules/mpc.py SOLVERS "
+                        "(the layer solves every call), 'daqp' (the default no-grad solver) or "
+                        "'all' (every one)")
     p.add_argument("--formulation", default="default", choices=["default", "literal"],
                    help="MPC formulation preset for the MPC controllers")
     p.add_argument("--threads", type=int, default=2,
@@ -106,7 +109,7 @@ def parse_args(argv=None):
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = p.parse_args(argv)
     if "all" in args.solvers:
-        args.solvers = list(SOLVERS)
+        args.solvers = [*SOLVERS, "daqp"]
     # SCS first: it is the reference of the ratio column.
     args.solvers = sorted(dict.fromkeys(args.solvers), key=lambda s: (s != "scs", s))
     for name, values in (("--robots", args.robots), ("--num-envs", args.num_envs)):
@@ -169,7 +172,12 @@ def make_profiled_controller(name: str, solver: str | None, formulation: str):
 
     kw = {}
     if name in MPC_CONTROLLERS:
-        kw["solver"] = solver
+        # "daqp": the layer's default backend behind DAQP for no-grad calls (what rollouts run);
+        # a layer backend: that backend solves every call.
+        if solver == "daqp":
+            kw["rollout_solver"] = "daqp"
+        else:
+            kw.update(solver=solver, rollout_solver="layer")
         if formulation != "default":
             kw["formulation"] = formulation
     return make_controller(name, **kw)

@@ -74,6 +74,9 @@ class Formulation:
         detour_margin_m: clearance the detour adds to the robot's circumscribed radius and its
             d_safe [m].
         detour_lookahead_m: farthest aim point along the detour path [m].
+        detour_replan_m: a robot's detour path is planned again once the clearance it needs
+            (radius + d_safe + margin) has moved by more than this since it was planned [m]
+            (0 = on every 5 cm step of d_safe; the sight checks always use the current one).
         detour_goal_shift_m: with ``detour``, a goal closer to a stopped robot than the robot's
             radius + d_safe + margin moves up to this far to where it is clearest, so that the
             reference does not end where d_safe forbids (0 = off; below the 0.3 m arrival radius).
@@ -87,6 +90,13 @@ class Formulation:
         increment_limits: enforce |Δu| bounds in the QP.
         lin_speed_floor_mps: linearise a (nearly) stopped robot as if it moved at this speed, so
             steering stays visible to the linear model (0 = literal).
+        static_d_safe_m: against a stopped (parked or collided) robot or an obstacle part the
+            barrier uses min(d_safe, this) [m]; a neighbour that does not move needs no margin
+            for its own motion, and the guard keeps contact away (None = d_safe for every
+            neighbour, the literal reading).
+        static_d_safe_range_m: apply ``static_d_safe_m`` only while the robot is within this
+            distance of its goal [m] (None = everywhere): a goal next to a parked robot can lie
+            closer to it than d_safe allows.
 
     Behind the MPC:
         guard: a robot keeps its MPC command only if, going on and then braking, it stays
@@ -111,6 +121,7 @@ class Formulation:
     detour: bool = True
     detour_margin_m: float = 0.1
     detour_lookahead_m: float = 3.0
+    detour_replan_m: float = 0.1
     detour_goal_shift_m: float = 0.0
     n_cbf: int = 3
     hocbf_horizon: int = 3
@@ -121,8 +132,10 @@ class Formulation:
     omega_weight_scale: float = 0.0
     increment_limits: bool = True
     lin_speed_floor_mps: float = 0.0
+    static_d_safe_m: float | None = None
+    static_d_safe_range_m: float | None = None
     guard: bool = True
-    guard_margin_m: float = 0.02
+    guard_margin_m: float = 0.005
 
     def __post_init__(self):
         _choice("reference", self.reference, ("path", "goal"))
@@ -145,9 +158,14 @@ class Formulation:
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
-                     "detour_margin_m", "detour_goal_shift_m", "guard_margin_m"):
+                     "detour_margin_m", "detour_goal_shift_m", "detour_replan_m",
+                     "guard_margin_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
+        for name in ("static_d_safe_m", "static_d_safe_range_m"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ValueError(f"Formulation: {name}={value} must be None (off) or >= 0 [m]")
         if not self.detour_lookahead_m > 0:
             raise ValueError(f"Formulation: detour_lookahead_m={self.detour_lookahead_m} must be > 0")
 
@@ -176,11 +194,14 @@ class Formulation:
             "detour": False,
             "detour_margin_m": 0.1,
             "detour_lookahead_m": 3.0,
+            "detour_replan_m": 0.0,
             "detour_goal_shift_m": 0.0,
             "rho_obs": 100.0,
             "omega_weight_scale": 1.0,
             "increment_limits": True,
             "lin_speed_floor_mps": 0.0,
+            "static_d_safe_m": None,
+            "static_d_safe_range_m": None,
             "guard": False,
             "guard_margin_m": 0.02,
         }

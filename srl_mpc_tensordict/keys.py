@@ -23,6 +23,7 @@ REFERENCE_CONTROLS = (AGENTS, "reference", "controls")  # (T, 2) for k = 0..T-1
 GSF_NEIGHBOR = (AGENTS, "gsf", "neighbor")  # (K,) int64, -1 = padding
 GSF_DIRECTION = (AGENTS, "gsf", "direction")  # (K, T, 2) unit, neighbour -> ego
 GSF_DISTANCE = (AGENTS, "gsf", "distance")  # (K, T) [m], >= 0 (signed < 0 on overlap)
+GSF_STATIC = (AGENTS, "gsf", "static")  # (K,) bool, neighbour is a stopped robot or obstacle part
 NEAREST_DISTANCE = (AGENTS, "nearest_distance")  # (1,) current distance to nearest object [m]
 
 OBS_GSF = (AGENTS, "observation", "gsf")  # (3, K, T)

@@ -176,6 +176,7 @@ def test_env_reference_aims_round_a_parked_wall(reference):
 @pytest.mark.parametrize("fields, match", [
     ({"detour_lookahead_m": 0.0}, "detour_lookahead_m"),
     ({"detour_margin_m": -0.1}, "detour_margin_m"),
+    ({"detour_replan_m": -0.1}, "detour_replan_m"),
 ])
 def test_bad_detour_settings_are_rejected(fields, match):
     with pytest.raises(ValueError, match=match):
@@ -187,6 +188,8 @@ def test_bad_planner_arguments_are_rejected():
         ParkedDetour(1, 1, cell_m=0.0)
     with pytest.raises(ValueError, match="penalty"):
         ParkedDetour(1, 1, penalty=0.5)
+    with pytest.raises(ValueError, match="replan_m=-1"):
+        ParkedDetour(1, 1, replan_m=-1)
 
 
 def test_goal_next_to_a_parked_robot_moves_to_the_clear_side():
@@ -245,3 +248,60 @@ def test_training_config_sets_the_detour_and_old_policy_files_keep_it_off(tmp_pa
     assert "detour" not in stage1.checkpoint["formulation"]
     assert stage1.formulation.detour is False
     assert make_controller("srl_mpc").formulation.detour is True  # the shipped file names it
+
+
+def test_bounded_search_gives_the_full_searchs_path():
+    """Dijkstra stops at the cost of the grid line from the robot; oracle: scipy's unbounded
+    Dijkstra on the same graph. The predecessor chains from the robot's cell must be identical."""
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(0)
+    planner = ParkedDetour(1, 1, margin_m=MARGIN)
+    for trial in range(12):
+        polys = _boxes(rng.uniform(1.0, 9.0, size=(6, 2)), half=rng.uniform(0.2, 0.5))
+        planner.reset()
+        planner._key[0] = ("trial", trial)
+        planner._clear[0] = planner._clearance(0, polys, None)
+        start, goal = rng.uniform(0.0, 10.0, size=(2, 2))
+        thr = 0.45
+        pred = planner._field(0, 0, goal, thr, start)
+        gi, gj = planner._cells(goal)
+        _, full = dijkstra(planner._graph(0, thr), indices=gi * planner.size + gj,
+                           return_predecessors=True)
+        si, sj = planner._cells(start)
+
+        def chain(p, node=si * planner.size + sj):
+            out = [node]
+            while p[node] >= 0:
+                node = int(p[node])
+                out.append(node)
+            return out
+
+        assert chain(pred) == chain(full)
+        assert chain(pred)[-1] == gi * planner.size + gj
+
+
+def test_a_path_is_planned_again_only_when_the_clearance_moves_beyond_replan_m():
+    planner = ParkedDetour(1, 1, margin_m=MARGIN, replan_m=0.1)
+    polys = _wall_world()
+    planner._key[0] = "wall"
+    planner._clear[0] = planner._clearance(0, polys, None)
+    start, goal = np.array([2.0, 5.0]), np.array([8.0, 5.0])
+    first = planner._field(0, 0, goal, 0.40, start)
+    assert planner._field(0, 0, goal, 0.45, start) is first  # within 0.1 m: kept
+    assert planner._field(0, 0, goal, 0.30, start) is first
+    moved = planner._field(0, 0, goal, 0.55, start)  # 0.15 m: planned again
+    assert moved is not first
+    # The re-planned field is the one a fresh planner finds for that clearance.
+    fresh = ParkedDetour(1, 1, margin_m=MARGIN)
+    fresh._key[0] = "wall"
+    fresh._clear[0] = planner._clear[0]
+    np.testing.assert_array_equal(moved, fresh._field(0, 0, goal, 0.55, start))
+    # The search stops at the cost of a path from the robot: a robot that then leaves the
+    # searched region gets a new search.
+    near, far = np.array([7.6, 5.0]), np.array([1.0, 1.0])
+    node = lambda p: int(planner._cells(p) @ [planner.size, 1])
+    short = planner._field(0, 1 - 1, np.array([8.0, 5.0]), 0.2, near)
+    assert short[node(near)] >= 0 and short[node(far)] < 0
+    again = planner._field(0, 0, np.array([8.0, 5.0]), 0.2, far)
+    assert again is not short and again[node(far)] >= 0

@@ -16,6 +16,7 @@ from srl_mpc_tensordict import keys
 from srl_mpc_tensordict.config import Formulation, ParamSpace, RobotLimits
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.modules.mpc import (
+    DEFAULT_SOLVER,
     SOLVERS,
     SRLMPCModule,
     brake_controls,
@@ -193,16 +194,24 @@ def accuracy_cases():
 _MODULES: dict = {}
 
 
+# Every cvxpylayers backend on its own (the layer solves no-grad calls too), and DAQP, the default
+# solver of no-grad calls.
+_ALL_SOLVERS = [*SOLVERS, "daqp"]
+
+
 def _module(solver: str, f: Formulation, **kw) -> SRLMPCModule:
     key = (solver, f, tuple(sorted(kw.items())))
     if key not in _MODULES:
-        _MODULES[key] = SRLMPCModule(f, LIMITS, solver=solver, **kw)
+        if solver == "daqp":
+            _MODULES[key] = SRLMPCModule(f, LIMITS, solver=DEFAULT_SOLVER, rollout_solver="daqp", **kw)
+        else:
+            _MODULES[key] = SRLMPCModule(f, LIMITS, solver=solver, rollout_solver="layer", **kw)
     return _MODULES[key]
 
 
 # ---------------------------------------------------------------------------- (a) accuracy
 @pytest.mark.parametrize("form", [*_FORMS, "random"])
-@pytest.mark.parametrize("solver", list(SOLVERS))
+@pytest.mark.parametrize("solver", _ALL_SOLVERS)
 def test_matches_uncondensed_reference(accuracy_cases, solver, form):
     td, ref = accuracy_cases[form]
     mod = _module(solver, _FORMS.get(form, _FORMS["default"]))
@@ -252,7 +261,7 @@ def test_safety_affine_matches_direct_evaluation():
 
 
 # ---------------------------------------------------------------------------- (d) fallback
-@pytest.mark.parametrize("solver", list(SOLVERS))
+@pytest.mark.parametrize("solver", _ALL_SOLVERS)
 def test_fallback_on_broken_robot(solver):
     f = Formulation()
     td = random_instances(6, seed=3, formulation=f)
@@ -281,7 +290,7 @@ def test_fallback_on_broken_robot(solver):
 def test_fallback_when_solver_raises(monkeypatch):
     f = Formulation()
     td = random_instances(4, seed=4, formulation=f)
-    mod = SRLMPCModule(f, LIMITS, solver="clarabel")
+    mod = SRLMPCModule(f, LIMITS, solver="clarabel", rollout_solver="layer")
 
     def boom(*args, **kwargs):
         raise RuntimeError("solver exploded")
@@ -291,6 +300,58 @@ def test_fallback_when_solver_raises(monkeypatch):
         out = mod(td)
     assert (out.get(keys.MPC_STATUS) == 1).all()
     assert torch.isfinite(out.get(keys.ACTION)).all()
+
+
+def test_daqp_failure_on_one_robot_falls_back(monkeypatch):
+    import daqp
+
+    f = Formulation()
+    td = random_instances(4, seed=4, formulation=f)
+    mod = SRLMPCModule(f, LIMITS)
+    assert mod.rollout_solver == "daqp"
+    with torch.no_grad():
+        good = mod(td.clone())
+    real, calls = daqp.solve, []
+
+    def flaky(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("solver exploded")
+        if len(calls) == 3:
+            x, fval, _, info = real(*args, **kwargs)
+            return x, fval, -4, info  # iteration limit
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(daqp, "solve", flaky)
+    with torch.no_grad():
+        out = mod(td.clone())
+    assert out.get(keys.MPC_STATUS).squeeze(-1).tolist() == [0, 1, 1, 0]
+    brake = brake_controls(td.get(keys.VELOCITY)[[1, 2]], LIMITS, f.horizon)
+    torch.testing.assert_close(out.get(keys.PLAN_CONTROLS)[[1, 2]], brake)
+    torch.testing.assert_close(out.get(keys.PLAN_CONTROLS)[[0, 3]],
+                               good.get(keys.PLAN_CONTROLS)[[0, 3]])
+
+
+def test_gradient_calls_use_the_layer_and_match_daqp():
+    """With a gradient asked for, the cvxpylayers layer solves; its solution is DAQP's."""
+    f = Formulation()
+    td = random_instances(8, seed=6, formulation=f)
+    mod = SRLMPCModule(f, LIMITS)
+    with torch.no_grad():
+        fast = mod(td.clone()).get(keys.PLAN_CONTROLS)
+    params = td.get(keys.MPC_PARAMS).clone().requires_grad_(True)
+    grad_td = td.clone()
+    grad_td.set(keys.MPC_PARAMS, params)
+    out = mod(grad_td).get(keys.PLAN_CONTROLS)
+    assert out.requires_grad
+    out.sum().backward()
+    assert torch.isfinite(params.grad).all() and params.grad.abs().sum() > 0
+    torch.testing.assert_close(out.detach(), fast, atol=1e-5, rtol=0)
+
+
+def test_unknown_rollout_solver_is_rejected():
+    with pytest.raises(ValueError, match="rollout_solver='osqp'"):
+        SRLMPCModule(rollout_solver="osqp")
 
 
 def test_inactive_robots_are_skipped():
@@ -421,3 +482,49 @@ def test_diffcp_gradients_match_moreau(solver):
     for r_out, g_out in zip(ref, got):
         for r, g in zip(r_out, g_out):
             torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------- static d_safe
+def test_static_d_safe_caps_the_margin_of_static_neighbours_only():
+    """``static_d_safe_m``: a static neighbour's barrier uses min(d_safe, cap); oracle: the plain
+    module with d_safe lowered to the cap (every neighbour static) or unchanged (none static)."""
+    cap = 0.15
+    f = Formulation(static_d_safe_m=cap)
+    td = random_instances(12, seed=11, formulation=f)
+    td.set(keys.MPC_PARAMS, torch.tensor([0.5, 2.0, 0.6], dtype=torch.float64).expand(12, 3).clone())
+    K = td.get(keys.GSF_NEIGHBOR).shape[-1]
+    mod, plain = _module("clarabel", f), _module("clarabel", Formulation())
+    assert keys.GSF_STATIC in mod.in_keys and keys.GSF_STATIC not in plain.in_keys
+    with pytest.raises(KeyError, match="static"):
+        mod(td.clone())  # the flag is required once the option is on
+    results = {}
+    for name, flag in (("all", True), ("none", False)):
+        t = td.clone()
+        t.set(keys.GSF_STATIC, torch.full((12, K), flag))
+        with torch.no_grad():
+            results[name] = mod(t).get(keys.PLAN_CONTROLS)
+    lowered = td.clone()
+    lowered.get(keys.MPC_PARAMS)[:, 2] = cap
+    with torch.no_grad():
+        expect_all = plain(lowered).get(keys.PLAN_CONTROLS)
+        expect_none = plain(td.clone()).get(keys.PLAN_CONTROLS)
+    torch.testing.assert_close(results["all"], expect_all, atol=1e-6, rtol=0)
+    torch.testing.assert_close(results["none"], expect_none, atol=1e-6, rtol=0)
+    assert (results["all"] - results["none"]).abs().max() > 1e-3  # the cap changes plans here
+    with pytest.raises(ValueError, match="static_d_safe_m=-0.1"):
+        Formulation(static_d_safe_m=-0.1)
+
+
+def test_env_flags_stopped_neighbours_as_static():
+    env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5)
+    td = env.reset()
+    with torch.no_grad():
+        ro = env.rollout(60, SRLMPCModule(), break_when_any_done=False)
+    nxt = ro.get("next")
+    static, nbr = nxt.get(keys.GSF_STATIC), nxt.get(keys.GSF_NEIGHBOR)
+    stopped = (nxt.get(keys.ARRIVED) | nxt.get(keys.COLLIDED)).squeeze(-1)  # (B, t, N)
+    assert stopped.any(), "the rollout should park some robots"
+    expect = torch.gather(stopped[:, :, None, :].expand(-1, -1, 12, -1), 3, nbr.clamp_min(0))
+    expect &= nbr >= 0
+    assert torch.equal(static, expect)
+    assert td.get(keys.GSF_STATIC).dtype == torch.bool

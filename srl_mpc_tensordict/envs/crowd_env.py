@@ -9,7 +9,9 @@ Specs (B = num_envs, N = robots, V = max vertices, T = horizon, K = neighbours, 
     observation: agents (B, N): state (3), velocity (2), goal (2), start (2), footprint (V, 2),
                  arrived/collided/active (1) bool, nearest_distance (1),
                  nominal: states (T+1, 3), controls (T, 2); reference: states (T, 3), controls (T, 2),
-                 gsf: neighbor (K) int64, direction (K, T, 2), distance (K, T),
+                 gsf: neighbor (K) int64, direction (K, T, 2), distance (K, T), static (K) bool
+                 (a stopped robot or an obstacle part; with ``static_d_safe_range_m`` only for
+                 robots that near their goals),
                  observation: gsf (3, K, T), self (4), mpc_params (3)
                  root: episode () int64, step () int64, obstacles.vertices (M, V_o, 2) if M > 0
     action:      agents.action (2) = v [m/s], ω [rad/s]
@@ -169,7 +171,8 @@ class PolygonCrowdEnv(EnvBase):
                              f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
         self._detour = (ParkedDetour(b, n, extent_m=(-1.0, self.world.size_m + 1.0),
                                      margin_m=f.detour_margin_m, lookahead_m=f.detour_lookahead_m,
-                                     goal_shift_m=f.detour_goal_shift_m)
+                                     goal_shift_m=f.detour_goal_shift_m,
+                                     replan_m=f.detour_replan_m)
                         if f.detour else None)
         self._allow_done_after_reset = mode == "evaluation"
         self._make_spec()
@@ -192,6 +195,7 @@ class PolygonCrowdEnv(EnvBase):
                 neighbor=Bounded(-1, n + self.n_obstacles - 1, shape=(*bn, k), dtype=torch.long),
                 direction=Bounded(-1.0, 1.0, shape=(*bn, k, t, 2)),
                 distance=u(k, t),
+                static=Categorical(2, shape=(*bn, k), dtype=torch.bool),
                 shape=bn,
             ),
             observation=C({"gsf": u(3, k, t), "self": u(4)}, shape=bn),
@@ -614,6 +618,13 @@ class PolygonCrowdEnv(EnvBase):
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                               obstacle_geoms=self._obstacle_geoms)
         ref_s, ref_u = self.reference(gsf, world_v)
+        idx = gsf.neighbor.clamp(0, n - 1)
+        stopped_nbr = torch.gather((~active)[:, None, :].expand(b, n, n), 2, idx)
+        static = (gsf.neighbor >= n) | ((gsf.neighbor >= 0) & stopped_nbr)
+        if f.static_d_safe_range_m is not None:
+            # With a range, only robots that near their goals see their static neighbours so.
+            near = (self._state[..., :2] - self._goal).norm(dim=-1) < f.static_d_safe_range_m
+            static = static & near[..., None]
         f32 = lambda x: x.to(torch.float32)
         obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
         obs_self = torch.cat([self._vel[..., :1], self._params], -1)
@@ -625,7 +636,7 @@ class PolygonCrowdEnv(EnvBase):
             "nominal": {"states": f32(nom_s), "controls": f32(nom_u)},
             "reference": {"states": f32(ref_s), "controls": f32(ref_u)},
             "gsf": {"neighbor": gsf.neighbor, "direction": f32(gsf.direction),
-                    "distance": f32(gsf.distance)},
+                    "distance": f32(gsf.distance), "static": static},
             "observation": {"gsf": f32(obs_gsf), "self": f32(obs_self)},
             "mpc_params": f32(self._params),
         }

@@ -16,7 +16,10 @@ next to a parked robot are not counted as blocked) gets a Dijkstra distance-to-g
 field is finite everywhere and a robot already inside the margin leaves it the short way). Its
 reference is then aimed at the farthest point, up to ``detour_lookahead_m`` of grid steps along
 the shortest path (Dijkstra's predecessors), that it sees in a straight line without going deeper into the margin.
-Robots whose segment is free keep the plain goal reference, bit for bit.
+Robots whose segment is free keep the plain goal reference, bit for bit. A robot's field is kept
+while the static set and its goal stay the same and its needed clearance stays within
+``replan_m`` of the one it was planned for (d_safe moves every step in training; re-planning on
+each 5 cm of it cost most of the env's time); the sight checks always use the current clearance.
 
 A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
 be out of reach for a robot that keeps its d_safe. With ``goal_shift_m`` > 0 such a goal moves,
@@ -56,12 +59,14 @@ class ParkedDetour:
             the path the aim point may lie [m], counted as ``lookahead_m / cell_m`` grid steps
             (a diagonal step counts as one, so up to √2 times that on diagonals); goal_shift_m: how far a goal that lies closer
             than the needed clearance to the static set may move away from it [m] (0 = never;
-            keep it below the arrival radius so that the shifted goal still counts as arrived).
+            keep it below the arrival radius so that the shifted goal still counts as arrived);
+            replan_m: a robot's path is planned again once its needed clearance differs by more
+            than this from the one its path was planned for [m] (0 = on every change).
     """
 
     def __init__(self, num_envs: int, n_robots: int, extent_m: tuple[float, float] = (-1.0, 11.0),
                  cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
-                 lookahead_m: float = 3.0, goal_shift_m: float = 0.0):
+                 lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0):
         if not cell_m > 0:
             raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
         if not extent_m[1] - extent_m[0] > 2 * cell_m:
@@ -74,8 +79,10 @@ class ParkedDetour:
         self.size = int(round((extent_m[1] - extent_m[0]) / cell_m)) + 1
         self.margin, self.penalty, self.lookahead = float(margin_m), float(penalty), float(lookahead_m)
         self._near = max(1, int(round(0.5 / self.cell)))
-        if goal_shift_m < 0:
-            raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m} must be >= 0")
+        if goal_shift_m < 0 or replan_m < 0:
+            raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m} and replan_m={replan_m} "
+                             "must be >= 0")
+        self.replan_m = float(replan_m)
         self.goal_shift_m = float(goal_shift_m)
         axis = self.lo + self.cell * np.arange(self.size)
         self._gx, self._gy = np.meshgrid(axis, axis, indexing="ij")
@@ -147,19 +154,42 @@ class ParkedDetour:
         self._fields[key] = (self._key[bi], graph)
         return graph
 
-    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float) -> np.ndarray:
-        """(size², ) predecessor of every cell on its shortest path to ``goal`` (−9999 at the
-        goal), from scipy's Dijkstra rooted at the goal cell."""
+    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float, start: np.ndarray) -> np.ndarray:
+        """(size², ) predecessor of every cell within reach on its shortest path to ``goal``
+        (−9999 at the goal and beyond reach), from scipy's Dijkstra rooted at the goal cell.
+
+        Dijkstra stops at the cost of one known path from ``start``'s cell (the grid line to the
+        goal): every cell on the shortest path from there costs less, so the path is the one the
+        full search finds (up to ties). A cached field whose search did not reach the robot's
+        current cell is searched again."""
         key = (bi, i)
         cached = self._fields.get(key)
         tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
-        if cached is not None and cached[0] == tag:
-            return cached[1]
+        si, sj = self._cells(start)
         gi, gj = self._cells(goal)
-        _, pred = dijkstra(self._graph(bi, thr), indices=gi * self.size + gj,
-                           return_predecessors=True)
+        s_node, g_node = si * self.size + sj, gi * self.size + gj
+        if (cached is not None and cached[0][:2] == tag[:2]
+                and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
+                and (cached[1][s_node] >= 0 or s_node == g_node)):
+            return cached[1]
+        limit = self._line_cost(self._clear[bi] < thr, (si, sj), (gi, gj))
+        _, pred = dijkstra(self._graph(bi, thr), indices=g_node, return_predecessors=True,
+                           limit=limit * (1 + 1e-9) + 1e-9)
         self._fields[key] = (tag, pred)
         return pred
+
+    def _line_cost(self, inside: np.ndarray, a, b) -> float:
+        """Cost, in the grid graph, of the 8-connected grid line from cell ``a`` to cell ``b``
+        (``inside``: (size, size) bool cells that cost ``penalty``): a bound on the shortest."""
+        n = max(abs(b[0] - a[0]), abs(b[1] - a[1]))
+        if n == 0:
+            return 0.0
+        t = np.arange(n + 1) / n
+        ci = np.rint(a[0] + t * (b[0] - a[0])).astype(np.int64)
+        cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
+        cost = np.where(inside[ci, cj], self.penalty, 1.0)
+        step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
+        return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
 
     def _sample(self, clear: np.ndarray, xy: np.ndarray) -> np.ndarray:
         i, j = np.moveaxis(self._cells(xy), -1, 0)
@@ -235,7 +265,8 @@ class ParkedDetour:
                 blocked |= self._blocked(clear, line_start[bi, idx], goals, thr)
             for e in np.nonzero(blocked)[0]:
                 i, g, t = idx[e], goals[e], float(thr[e])
-                aim[bi, i] = self._aim_one(self._field(bi, i, g, t), clear, pos[bi, i], g, t)
+                aim[bi, i] = self._aim_one(self._field(bi, i, g, t, pos[bi, i]), clear, pos[bi, i],
+                                           g, t)
                 used[bi, i] = True
         return aim, target, used
 

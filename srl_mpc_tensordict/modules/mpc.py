@@ -14,6 +14,12 @@ The local problem of paper eq. ``cbf_optimization_problem`` is solved for every 
 
 All parameter products (weights × matrices) are formed in torch, so the cvxpy problem is DPP with
 parameters ``M, m, u_prev, G, h`` only.
+
+Rollouts (collection, evaluation) need no gradient through the MPC. There the same QP goes, by
+default, to DAQP (``rollout_solver="daqp"``), a dual active-set solver for small dense QPs: it
+solves it to machine precision in tens of microseconds, about 10× faster than the layer's
+interior-point call (``benchmarks/mpc_solvers.py``). Whenever a gradient is asked for, the
+cvxpylayers layer solves it.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cvxpy as cp
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -32,7 +39,9 @@ from srl_mpc_tensordict import keys
 from srl_mpc_tensordict.config import Formulation, RobotLimits
 
 __all__ = [
+    "DEFAULT_ROLLOUT_SOLVER",
     "DEFAULT_SOLVER",
+    "ROLLOUT_SOLVERS",
     "SOLVERS",
     "SRLMPCModule",
     "brake_controls",
@@ -63,6 +72,9 @@ SOLVERS: dict[str, dict] = {
     "moreau": {"solver": "MOREAU", "args": {"solver": "ipm", "ipm_settings": _TIGHT_IPM}},
 }
 DEFAULT_SOLVER = "moreau"
+# Solvers for forward passes that need no gradient ("layer" = the cvxpylayers layer's own).
+ROLLOUT_SOLVERS = ("daqp", "layer")
+DEFAULT_ROLLOUT_SOLVER = "daqp"
 
 # Tolerance on the solver's bound satisfaction before a solution is rejected [same unit as u].
 _BOUND_TOL = 1e-3
@@ -108,7 +120,7 @@ def safety_affine(
         nominal_pos: (B, T, 2) nominal positions p̄_1..p̄_T [m].
         direction: (B, J, T, 2) unit μ̄ (neighbour → ego) at k = 1..T.
         distance: (B, J, T) d̄ at k = 1..T [m].
-        d_safe: (B,) safety margin [m].
+        d_safe: (B,) safety margin [m], or (B, J) one per neighbour.
 
     Returns:
         ``(H_lin, H_const)`` of shapes (B, J, T, n_u) and (B, J, T): H = H_lin @ u + H_const [m].
@@ -117,7 +129,7 @@ def safety_affine(
     H_const = (
         distance
         + (direction * (pos_const - nominal_pos).unsqueeze(1)).sum(-1)
-        - d_safe[:, None, None]
+        - (d_safe[:, :, None] if d_safe.dim() == 2 else d_safe[:, None, None])
     )
     return H_lin, H_const
 
@@ -206,6 +218,74 @@ def condense(
     return torch.stack(lins, 1), torch.stack(consts, 1)
 
 
+def solve_qp_daqp(
+    params: Sequence[torch.Tensor], limits: RobotLimits, rho_obs: float, increment_limits: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve the batched QP of :class:`SRLMPCModule` with DAQP, one problem at a time (no gradient).
+
+    The layer's problem ``min ‖M u + m‖² + (ρ/2)‖e‖²`` s.t. the input box, the increment bounds
+    ``|u_k − u_{k−1}| ≤ Δ`` (u_{−1} = ``u_prev``) and ``e ≥ 0``, ``e + G u ≥ −h`` is written as
+    DAQP's ``min ½xᵀHx + fᵀx``, ``lo ≤ x ≤ hi`` (simple bounds on x = [u, e]), ``lo_A ≤ A x ≤ hi_A``.
+    The set-up is batched in numpy; only the solver call loops (DAQP has no batch interface).
+
+    Args:
+        params: ``(M, m, u_prev[, G, h])`` as the layer takes them: (b, r, 2T), (b, r), (b, 2),
+            (b, E, 2T), (b, E).
+
+    Returns:
+        u (b, 2T) float64 and ok (b,) bool (False where DAQP did not report an optimum; u is 0
+        there).
+    """
+    import daqp
+
+    M, m, u_prev = (p.detach().cpu().numpy().astype(np.float64) for p in params[:3])
+    b, _, n_u = M.shape
+    T = n_u // 2
+    if len(params) > 3:
+        G, h = (p.detach().cpu().numpy().astype(np.float64) for p in params[3:5])
+    else:
+        G, h = np.zeros((b, 0, n_u)), np.zeros((b, 0))
+    n_e = G.shape[1]
+    n_x = n_u + n_e
+    inf = 1e30  # DAQP's infinity
+    H = np.zeros((b, n_x, n_x))
+    H[:, :n_u, :n_u] = 2.0 * np.einsum("bri,brj->bij", M, M)
+    H[:, n_u:, n_u:] = rho_obs * np.eye(n_e)
+    f = np.zeros((b, n_x))
+    f[:, :n_u] = 2.0 * np.einsum("bri,br->bi", M, m)
+    lo = np.concatenate([np.tile([limits.v_min_mps, -limits.w_max_radps], T), np.zeros(n_e)])
+    hi = np.concatenate([np.tile([limits.v_max_mps, limits.w_max_radps], T), np.full(n_e, inf)])
+    rows_A, lo_A, hi_A = [], [], []
+    if increment_limits:
+        D = np.zeros((n_u, n_x))
+        D[:, :n_u] = np.eye(n_u) - np.eye(n_u, k=-2)  # u_k − u_{k−1}; k = 0 against u_prev
+        delta = np.tile([limits.dv_max_mps, limits.dw_max_radps], T)
+        c = np.zeros((b, n_u))
+        c[:, :2] = u_prev
+        rows_A.append(np.broadcast_to(D, (b, n_u, n_x)))
+        lo_A.append(c - delta)
+        hi_A.append(c + delta)
+    if n_e:
+        S = np.concatenate([G, np.broadcast_to(np.eye(n_e), (b, n_e, n_e))], -1)  # e + G u
+        rows_A.append(S)
+        lo_A.append(-h)
+        hi_A.append(np.full((b, n_e), inf))
+    A = np.ascontiguousarray(np.concatenate(rows_A, 1) if rows_A else np.zeros((b, 0, n_x)))
+    upper = np.concatenate([np.broadcast_to(hi, (b, n_x))] + hi_A, 1)
+    lower = np.concatenate([np.broadcast_to(lo, (b, n_x))] + lo_A, 1)
+    sense = np.zeros(upper.shape[1], dtype=np.int32)
+    u = np.zeros((b, n_u))
+    ok = np.zeros(b, dtype=bool)
+    for i in range(b):
+        try:
+            x, _, flag, _ = daqp.solve(H[i], f[i], A[i], upper[i], lower[i], sense.copy())
+        except Exception:  # noqa: BLE001 - a failing robot gets the braking fallback
+            continue
+        if flag == 1 and np.isfinite(x).all():
+            u[i], ok[i] = x[:n_u], True
+    return torch.from_numpy(u), torch.from_numpy(ok)
+
+
 def brake_controls(last_control: torch.Tensor, limits: RobotLimits, horizon: int) -> torch.Tensor:
     """Fallback plan: v and ω move toward 0 by at most dv_max / dw_max per step.
 
@@ -259,9 +339,11 @@ class _Inputs:
     direction: torch.Tensor
     distance: torch.Tensor
     params: torch.Tensor
+    static: torch.Tensor | None = None
 
     def select(self, idx: torch.Tensor) -> _Inputs:
-        return _Inputs(**{f: getattr(self, f)[idx] for f in self.__dataclass_fields__})
+        return _Inputs(**{f: None if getattr(self, f) is None else getattr(self, f)[idx]
+                          for f in self.__dataclass_fields__})
 
 
 class SRLMPCModule(TensorDictModuleBase):
@@ -283,6 +365,8 @@ class SRLMPCModule(TensorDictModuleBase):
         ``("agents","gsf","distance")`` (*batch, K, T): d̄ [m], k = 1..T. The first ``n_cbf``
             neighbours (closest first) get safety terms.
         ``("agents","mpc_params")`` (*batch, 3): λ = [w_p, w_u, d_safe [m]].
+        ``("agents","gsf","static")`` (*batch, K) bool, read only with
+            ``Formulation.static_d_safe_m``: neighbours whose barrier uses min(d_safe, that).
         ``("agents","arrived")``, ``("agents","collided")`` (*batch, 1) bool, optional: a robot with
             either set is not solved (zero action, plan = hold, status 0).
 
@@ -301,8 +385,11 @@ class SRLMPCModule(TensorDictModuleBase):
     Args:
         formulation: QP choices (horizon, n_cbf, H_c, γ, ρ, penalty, ...); default ``Formulation()``.
         limits: robot limits and Δt; default ``RobotLimits()``.
-        solver: ``"moreau"`` (default, fastest that passes the accuracy tests), ``"clarabel"``
-            (diffcp + Clarabel) or ``"scs"`` (diffcp + SCS, the paper's).
+        solver: the cvxpylayers backend: ``"moreau"`` (default, fastest that passes the accuracy
+            tests), ``"clarabel"`` (diffcp + Clarabel) or ``"scs"`` (diffcp + SCS, the paper's).
+        rollout_solver: ``"daqp"`` (default): forward passes that need no gradient (no
+            ``requires_grad`` input, or under ``torch.no_grad``) solve the same QP with DAQP;
+            ``"layer"``: the layer solves every call.
         solver_args: extra solver options merged over the backend defaults (e.g. ``{"eps_abs":
             1e-9}`` for SCS, ``{"mode": "dense"}`` for exact diffcp gradients).
         cost_factor: ``"qr"`` (cost factor reduced to its 2T × 2T QR factor) or ``"full"``
@@ -317,6 +404,7 @@ class SRLMPCModule(TensorDictModuleBase):
         solver_args: dict | None = None,
         *,
         cost_factor: str = "qr",
+        rollout_solver: str = DEFAULT_ROLLOUT_SOLVER,
     ):
         super().__init__()
         self.formulation = formulation if formulation is not None else Formulation()
@@ -327,7 +415,11 @@ class SRLMPCModule(TensorDictModuleBase):
             raise ValueError(
                 f"SRLMPCModule: cost_factor={cost_factor!r} is unknown; allowed: {_COST_FACTORS}"
             )
+        if rollout_solver not in ROLLOUT_SOLVERS:
+            raise ValueError(f"SRLMPCModule: rollout_solver={rollout_solver!r} is unknown; "
+                             f"allowed: {list(ROLLOUT_SOLVERS)}")
         self.solver = solver
+        self.rollout_solver = rollout_solver
         self.cost_factor = cost_factor
         self.solver_args = {**SOLVERS[solver]["args"], **(solver_args or {})}
         self.in_keys = [
@@ -335,6 +427,8 @@ class SRLMPCModule(TensorDictModuleBase):
             keys.REFERENCE_STATES, keys.REFERENCE_CONTROLS, keys.GSF_NEIGHBOR, keys.GSF_DIRECTION,
             keys.GSF_DISTANCE, keys.MPC_PARAMS,
         ]
+        if self.formulation.static_d_safe_m is not None:
+            self.in_keys.append(keys.GSF_STATIC)
         self.out_keys = [keys.ACTION, keys.PLAN_STATES, keys.PLAN_CONTROLS, keys.MPC_STATUS]
         self._layer = self._build_layer()
 
@@ -428,6 +522,9 @@ class SRLMPCModule(TensorDictModuleBase):
         out = [M, m, x.velocity]
         if self.n_safety:
             J = f.n_cbf
+            if f.static_d_safe_m is not None:
+                d_safe = torch.where(x.static[:, :J], d_safe.clamp(max=f.static_d_safe_m)[:, None],
+                                     d_safe[:, None])
             H_lin, H_const = safety_affine(
                 pos_lin, S_const[..., :2], x.nominal_states[:, 1:, :2], x.direction[:, :J],
                 x.distance[:, :J], d_safe,
@@ -469,6 +566,10 @@ class SRLMPCModule(TensorDictModuleBase):
 
     def _solve(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Batched solve that never raises: on an exception, retry robot by robot."""
+        needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in params)
+        if self.rollout_solver == "daqp" and not needs_grad:
+            f = self.formulation
+            return solve_qp_daqp(params, self.limits, f.rho_obs, f.increment_limits)
         try:
             return self._call_layer(params)
         except Exception as err:  # noqa: BLE001 - any solver error must end in the fallback
@@ -550,8 +651,13 @@ class SRLMPCModule(TensorDictModuleBase):
         specs["neighbor"] = (keys.GSF_NEIGHBOR, (K,))
         specs["direction"] = (keys.GSF_DIRECTION, (K, T, 2))
         specs["distance"] = (keys.GSF_DISTANCE, (K, T))
+        if f.static_d_safe_m is not None:
+            specs["static"] = (keys.GSF_STATIC, (K,))
         for name, (key, tail) in specs.items():
-            t = td.get(key)
+            t = td.get(key, None)
+            if t is None:
+                why = " (Formulation.static_d_safe_m is set)" if name == "static" else ""
+                raise KeyError(f"SRLMPCModule: {key} is missing from the input{why}")
             if tuple(t.shape) != tuple(lead) + tail:
                 raise ValueError(f"SRLMPCModule: {key} has shape {tuple(t.shape)}; expected "
                                  f"{tuple(lead) + tail} (*batch={tuple(lead)}, T={T}, K={K})")
@@ -561,7 +667,7 @@ class SRLMPCModule(TensorDictModuleBase):
         flat = {"state": state.reshape(B, 3).to(torch.float64)}
         for name, t in tensors.items():
             t = t.reshape(B, *t.shape[len(lead):]).to(dev)
-            flat[name] = t if name == "neighbor" else t.to(torch.float64)
+            flat[name] = t if name in ("neighbor", "static") else t.to(torch.float64)
         return _Inputs(**flat), lead
 
     def _inactive(self, td: TensorDictBase, lead: torch.Size) -> torch.Tensor:

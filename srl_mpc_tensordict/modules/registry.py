@@ -64,7 +64,8 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
         formulation: ``"default"`` (our measured defaults), ``"literal"`` (SPEC §4 as written) or a
             :class:`Formulation` (MPC controllers only).
         **overrides: any ``Formulation`` field (e.g. ``rho_obs=1000``); ``w_p``, ``w_u``,
-            ``d_safe`` for the fixed-parameter MPCs; ``solver``, ``solver_args``, ``limits``;
+            ``d_safe`` for the fixed-parameter MPCs; ``solver``, ``solver_args``, ``rollout_solver``,
+            ``limits``;
             ``checkpoint`` for ``srl_mpc`` (default: the shipped policy); constructor keywords for the baselines.
 
     Returns:
@@ -90,7 +91,8 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
     if name == "dist_mpc":
         f_fields.setdefault("penalty", "distance")
-    mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args") if k in overrides}
+    mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args", "rollout_solver")
+              if k in overrides}
     if name == "srl_mpc":
         from ..policy import load_srl_mpc
 

@@ -76,16 +76,18 @@ def make_srl_mpc_policy(
     networks: PolicyNetworks | None = None,
     solver: str | None = None,
     solver_args: dict | None = None,
+    rollout_solver: str | None = None,
 ) -> SRLMPCPolicy:
     """Build the SRL-MPC policy pipeline and the modules ``ClipPPOLoss`` needs.
 
     The actor reads ``("agents","observation","gsf")`` (*batch, 3, K, T) and
     ``("agents","observation","self")`` (*batch, 4) and samples Δλ from a TanhNormal over the
     increment bounds of ``params`` (SPEC §5); ``ParameterUpdate`` applies λ ← clip(λ + Δλ, Λ) to
-    ``("agents","mpc_params")``; the MPC writes ``("agents","action")``.
+    ``("agents","mpc_params")``; the MPC writes ``("agents","action")``. ``solver`` /
+    ``solver_args`` / ``rollout_solver`` go to :class:`SRLMPCModule` (None = its defaults).
     """
     from ..modules.guard import BrakeGuard
-    from ..modules.mpc import DEFAULT_SOLVER, SRLMPCModule
+    from ..modules.mpc import DEFAULT_ROLLOUT_SOLVER, DEFAULT_SOLVER, SRLMPCModule
     from ..modules.params import ParameterUpdate
 
     params = params or ParamSpace()
@@ -106,7 +108,8 @@ def make_srl_mpc_policy(
     critic = TensorDictSequential(
         encoder, TensorDictModule(networks.critic, in_keys=[FEATURE], out_keys=[VALUE])
     )
-    mpc = SRLMPCModule(formulation, limits, solver or DEFAULT_SOLVER, solver_args)
+    mpc = SRLMPCModule(formulation, limits, solver or DEFAULT_SOLVER, solver_args,
+                       rollout_solver=rollout_solver or DEFAULT_ROLLOUT_SOLVER)
     guard = BrakeGuard.for_formulation(mpc.formulation, mpc.limits)
     pipeline = TensorDictSequential(actor, ParameterUpdate(params), mpc, *guard)
     return SRLMPCPolicy(pipeline, actor, critic, networks, mpc, guard)
@@ -175,7 +178,8 @@ def read_policy_checkpoint(path=None) -> dict:
 
 def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                  limits: RobotLimits | None = None, solver: str | None = None,
-                 solver_args: dict | None = None, **formulation_fields):
+                 solver_args: dict | None = None, rollout_solver: str | None = None,
+                 **formulation_fields):
     """The ``srl_mpc`` controller from a checkpoint (default: the shipped policy).
 
     ``formulation`` None uses the formulation stored in the checkpoint: what the policy was
@@ -206,7 +210,7 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                          f"match the policy networks: {err}") from err
     networks.eval()
     ctrl = deployed_controller(make_srl_mpc_policy(form, limits, params, networks, solver,
-                                                   solver_args), form, params)
+                                                   solver_args, rollout_solver), form, params)
     ctrl.checkpoint = ckpt
     return ctrl
 

@@ -28,7 +28,9 @@ class TrainConfig:
         seed: training seed (0; evaluation uses 100, validation ``val_seed``).
         collector: ``"sync"`` (one process, ``torchrl.collectors.Collector``) or ``"multisync"``
             (``MultiSyncCollector`` with ``workers`` processes, one thread each).
-        formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend.
+        formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend
+            (the cvxpylayers layer); rollout_solver: the solver of the no-grad collection and
+            validation rollouts (``"daqp"``, or ``"layer"`` for the layer's own).
         val_every: validate every this many batches (0 = never); val_episodes, val_robots,
             val_seed: validation episodes on their own seed family (never seed 100).
         ckpt_every: Lightning checkpoint every this many batches (resume points).
@@ -80,6 +82,7 @@ class TrainConfig:
     workers: int = 2
     formulation: str = "default"
     solver: str = "moreau"
+    rollout_solver: str = "daqp"
     val_every: int = 200
     val_episodes: int = 16
     val_robots: int = 15

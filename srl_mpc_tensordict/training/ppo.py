@@ -116,7 +116,8 @@ class PPOModule(pl.LightningModule):
 
             self.networks.load_state_dict(read_policy_checkpoint(cfg.init_from)["state_dict"])
         self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
-                                          self.networks, cfg.solver)
+                                          self.networks, cfg.solver,
+                                          rollout_solver=cfg.rollout_solver)
         self.loss = ClipPPOLoss(
             self.policy.actor, self.policy.critic, clip_epsilon=cfg.clip_epsilon,
             entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
