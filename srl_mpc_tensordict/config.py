@@ -132,8 +132,8 @@ class Formulation:
     omega_weight_scale: float = 0.0
     increment_limits: bool = True
     lin_speed_floor_mps: float = 0.0
-    static_d_safe_m: float | None = None
-    static_d_safe_range_m: float | None = None
+    static_d_safe_m: float | None = 0.15
+    static_d_safe_range_m: float | None = 1.0
     guard: bool = True
     guard_margin_m: float = 0.005
 
@@ -201,9 +201,9 @@ class Formulation:
             "increment_limits": True,
             "lin_speed_floor_mps": 0.0,
             "static_d_safe_m": None,
-            "static_d_safe_range_m": None,
+            "static_d_safe_range_m": 1.0,
             "guard": False,
-            "guard_margin_m": 0.02,
+            "guard_margin_m": 0.005,
         }
         base.update(overrides)
         return cls(**base)

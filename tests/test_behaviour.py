@@ -87,7 +87,7 @@ def test_literal_reading_stays_selectable():
     changed = {f.name for f in dataclasses.fields(Formulation)
                if getattr(Formulation(), f.name) != getattr(lit, f.name)}
     assert changed == {"reference", "ref_taper_m", "avoid_turn_rad", "avoid_turn_static", "detour", "guard",
-                       "rho_obs", "omega_weight_scale"}
+                       "rho_obs", "omega_weight_scale", "static_d_safe_m", "detour_replan_m"}
 
 
 @pytest.mark.parametrize("fields", [

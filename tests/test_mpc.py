@@ -33,7 +33,8 @@ LIMITS = RobotLimits()
 def random_instances(n: int, seed: int, formulation: Formulation | None = None,
                      dtype=torch.float64) -> TensorDict:
     """Plausible random robots: nominal = current state held at the last control, goal-aimed
-    reference, neighbours (robots 0.1-2 m away, some moving, some padding) as circles of 0.2 m."""
+    reference, neighbours (robots 0.1-2 m away, some moving, some padding) as circles of 0.2 m;
+    the ones that do not move are flagged static (``("agents","gsf","static")``)."""
     f = formulation or Formulation()
     T, K, dt = f.horizon, f.n_neighbors, LIMITS.dt_s
     g = torch.Generator().manual_seed(seed)
@@ -71,10 +72,12 @@ def random_instances(n: int, seed: int, formulation: Formulation | None = None,
     order = distance.min(-1).values.argsort(-1)
     direction = direction.gather(1, order[..., None, None].expand(-1, -1, T, 2))
     distance = distance.gather(1, order[..., None].expand(-1, -1, T))
+    static = (qv == 0).all(-1).gather(1, order)
     n_valid = torch.randint(1, K + 1, (n,), generator=g)
     neighbor = torch.arange(K).expand(n, K).clone()
     pad = torch.arange(K)[None] >= n_valid[:, None]
     neighbor[pad] = -1
+    static &= ~pad
     direction = torch.where(pad[..., None, None], torch.tensor([1.0, 0.0], dtype=torch.float64),
                             direction)
     distance = torch.where(pad[..., None], torch.full_like(distance, 10.0), distance)
@@ -85,6 +88,7 @@ def random_instances(n: int, seed: int, formulation: Formulation | None = None,
             keys.NOMINAL_CONTROLS: nom_u, keys.REFERENCE_STATES: ref_s,
             keys.REFERENCE_CONTROLS: ref_u, keys.GSF_NEIGHBOR: neighbor,
             keys.GSF_DIRECTION: direction, keys.GSF_DISTANCE: distance, keys.MPC_PARAMS: params,
+            keys.GSF_STATIC: static,
         },
         batch_size=[],
     )
@@ -100,6 +104,8 @@ def reference_solve(td: TensorDict, i: int, f: Formulation, lim: RobotLimits = L
           keys.REFERENCE_STATES, keys.REFERENCE_CONTROLS, keys.GSF_DIRECTION, keys.GSF_DISTANCE,
           keys.MPC_PARAMS)}
     nbr = td.get(keys.GSF_NEIGHBOR)[i].numpy()
+    static = (td.get(keys.GSF_STATIC)[i].numpy() if f.static_d_safe_m is not None
+              else np.zeros(nbr.shape, dtype=bool))
     T, dt = f.horizon, lim.dt_s
     s0, u_prev = g[keys.STATE], g[keys.VELOCITY]
     sb, ub = g[keys.NOMINAL_STATES].copy(), g[keys.NOMINAL_CONTROLS]
@@ -137,7 +143,8 @@ def reference_solve(td: TensorDict, i: int, f: Formulation, lim: RobotLimits = L
         if nbr[j] < 0 or f.penalty == "none":
             continue
         mu, d = g[keys.GSF_DIRECTION][j], g[keys.GSF_DISTANCE][j]
-        H = [d[k - 1] + mu[k - 1] @ (S[k, :2] - sb[k, :2]) - d_safe for k in range(1, T + 1)]
+        ds = min(d_safe, f.static_d_safe_m) if static[j] else d_safe
+        H = [d[k - 1] + mu[k - 1] @ (S[k, :2] - sb[k, :2]) - ds for k in range(1, T + 1)]
         a = 1 - f.gamma
         if f.penalty == "hocbf":
             terms = [H[k + 1] - 2 * a * H[k] + a * a * H[k - 1] for k in range(1, f.hocbf_horizon + 1)]
@@ -489,14 +496,16 @@ def test_static_d_safe_caps_the_margin_of_static_neighbours_only():
     """``static_d_safe_m``: a static neighbour's barrier uses min(d_safe, cap); oracle: the plain
     module with d_safe lowered to the cap (every neighbour static) or unchanged (none static)."""
     cap = 0.15
-    f = Formulation(static_d_safe_m=cap)
+    f = Formulation(static_d_safe_m=cap, static_d_safe_range_m=None)
     td = random_instances(12, seed=11, formulation=f)
     td.set(keys.MPC_PARAMS, torch.tensor([0.5, 2.0, 0.6], dtype=torch.float64).expand(12, 3).clone())
     K = td.get(keys.GSF_NEIGHBOR).shape[-1]
-    mod, plain = _module("clarabel", f), _module("clarabel", Formulation())
+    mod, plain = _module("clarabel", f), _module("clarabel", Formulation(static_d_safe_m=None))
     assert keys.GSF_STATIC in mod.in_keys and keys.GSF_STATIC not in plain.in_keys
+    missing = td.clone()
+    del missing[keys.GSF_STATIC]
     with pytest.raises(KeyError, match="static"):
-        mod(td.clone())  # the flag is required once the option is on
+        mod(missing)  # the flag is required once the option is on
     results = {}
     for name, flag in (("all", True), ("none", False)):
         t = td.clone()
@@ -516,10 +525,11 @@ def test_static_d_safe_caps_the_margin_of_static_neighbours_only():
 
 
 def test_env_flags_stopped_neighbours_as_static():
-    env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5)
+    env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5,
+                   formulation=Formulation(static_d_safe_range_m=None))
     td = env.reset()
     with torch.no_grad():
-        ro = env.rollout(60, SRLMPCModule(), break_when_any_done=False)
+        ro = env.rollout(60, SRLMPCModule(env.formulation), break_when_any_done=False)
     nxt = ro.get("next")
     static, nbr = nxt.get(keys.GSF_STATIC), nxt.get(keys.GSF_NEIGHBOR)
     stopped = (nxt.get(keys.ARRIVED) | nxt.get(keys.COLLIDED)).squeeze(-1)  # (B, t, N)
@@ -528,3 +538,20 @@ def test_env_flags_stopped_neighbours_as_static():
     expect &= nbr >= 0
     assert torch.equal(static, expect)
     assert td.get(keys.GSF_STATIC).dtype == torch.bool
+
+
+def test_static_range_flags_only_robots_near_their_goals():
+    f = Formulation(static_d_safe_m=0.1, static_d_safe_range_m=1.0)
+    env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5, formulation=f)
+    with torch.no_grad():
+        ro = env.rollout(60, SRLMPCModule(f), break_when_any_done=False)
+    nxt = ro.get("next")
+    static, nbr = nxt.get(keys.GSF_STATIC), nxt.get(keys.GSF_NEIGHBOR)
+    stopped = (nxt.get(keys.ARRIVED) | nxt.get(keys.COLLIDED)).squeeze(-1)
+    d_goal = (nxt.get(keys.STATE)[..., :2].double() - nxt.get(("agents", "goal")).double()).norm(dim=-1)
+    expect = torch.gather(stopped[:, :, None, :].expand(-1, -1, 12, -1), 3, nbr.clamp_min(0))
+    expect &= (nbr >= 0) & (d_goal < 1.0)[..., None]
+    clear = ((d_goal - 1.0).abs() > 1e-4)[..., None].expand_as(static)  # float32 keys
+    assert (static & ~expect & clear).sum() == 0 and (expect & ~static & clear).sum() == 0
+    assert expect.any() and (static != torch.gather(
+        stopped[:, :, None, :].expand(-1, -1, 12, -1), 3, nbr.clamp_min(0)) & (nbr >= 0)).any()
