@@ -308,8 +308,12 @@ class ParkedDetour:
         if path[-1] == gi * self.size + gj:
             pts = pts.astype(np.float64)
             pts[-1] = g
-        free = ~self._blocked(clear, p, pts, thr)
         # The farthest path point in sight; none in sight (the robot is in a corner of the
-        # margin): half a metre along the path, which itself keeps out of the margin.
+        # margin): half a metre along the path, which itself keeps out of the margin. The
+        # farthest point alone is checked first: in open space it is in sight, and the answer is
+        # the same as checking every point.
+        if not self._blocked(clear, p, pts[-1:], thr)[0]:
+            return pts[-1]
+        free = ~self._blocked(clear, p, pts, thr)
         k = int(np.nonzero(free)[0].max()) if free.any() else min(len(pts), self._near) - 1
         return pts[k]
