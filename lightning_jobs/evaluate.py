@@ -55,6 +55,10 @@ def parse_args(argv=None):
     p.add_argument("--no-guard", action="store_true",
                    help="MPC controllers without the braking guard behind the MPC "
                         "(Formulation.guard = False; cells are named e.g. manual_mpc_noguard)")
+    p.add_argument("--no-static-cap", action="store_true",
+                   help="MPC controllers without the smaller d_safe against parked robots near "
+                        "the goal (Formulation.static_d_safe_m = None; cells are named e.g. "
+                        "manual_mpc_nostaticcap)")
     p.add_argument("--label", default=None,
                    help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. '_wp1' "
                         "writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc_wp1); "
@@ -71,7 +75,9 @@ def parse_args(argv=None):
 
 
 # --no-<feature> flags: the Formulation field each switches off, and the cell-name suffix.
-FEATURES_OFF = {"no_detour": ("detour", "_nodetour"), "no_guard": ("guard", "_noguard")}
+# --no-<feature> flag → (Formulation field, cell-name suffix, the field's "off" value).
+FEATURES_OFF = {"no_detour": ("detour", "_nodetour", False), "no_guard": ("guard", "_noguard", False),
+                "no_static_cap": ("static_d_safe_m", "_nostaticcap", None)}
 
 
 def fixed_params(args: dict) -> dict:
@@ -81,12 +87,12 @@ def fixed_params(args: dict) -> dict:
 
 def label(args: dict, name: str) -> str:
     """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given),
-    plus ``_nodetour`` / ``_noguard`` for an MPC controller run with ``--no-detour`` /
-    ``--no-guard``."""
+    plus ``_nodetour`` / ``_noguard`` / ``_nostaticcap`` for an MPC controller run with
+    ``--no-detour`` / ``--no-guard`` / ``--no-static-cap``."""
     from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
 
     if name in MPC_CONTROLLERS:
-        name += "".join(suffix for flag, (_, suffix) in FEATURES_OFF.items() if args.get(flag))
+        name += "".join(suffix for flag, (_, suffix, _) in FEATURES_OFF.items() if args.get(flag))
     lam = fixed_params(args)
     if not lam:
         return name
@@ -112,7 +118,7 @@ def run_cell(args: dict, name: str, n: int):
         kw["checkpoint"] = args["checkpoint"]
     kw.update(fixed_params(args))
     if name in MPC_CONTROLLERS:
-        kw.update({field: False for flag, (field, _) in FEATURES_OFF.items() if args.get(flag)})
+        kw.update({field: off for flag, (field, _, off) in FEATURES_OFF.items() if args.get(flag)})
     t0 = time.time()
     res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),

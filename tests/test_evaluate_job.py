@@ -100,11 +100,11 @@ def test_no_guard_flag_reaches_the_controller_and_names_the_cell(tmp_path, monke
     real = evaluation.evaluate
 
     def spy(name, **kw):
-        seen.append((name, kw.get("guard"), kw.get("detour")))
+        seen.append((name, kw.get("guard"), kw.get("detour"), kw.get("static_d_safe_m", "unset")))
         return real(name, **kw)
 
     monkeypatch.setattr(evaluation, "evaluate", spy)
     rows = main(["--controllers", "manual_mpc", "orca", "--robots", "3", "--no-guard",
-                 "--no-detour", "--out", str(tmp_path)] + BASE)
-    assert seen == [("manual_mpc", False, False), ("orca", None, None)]
-    assert [r["controller"] for r in rows] == ["manual_mpc_nodetour_noguard", "orca"]
+                 "--no-detour", "--no-static-cap", "--out", str(tmp_path)] + BASE)
+    assert seen == [("manual_mpc", False, False, None), ("orca", None, None, "unset")]
+    assert [r["controller"] for r in rows] == ["manual_mpc_nodetour_noguard_nostaticcap", "orca"]
