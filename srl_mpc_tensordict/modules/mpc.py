@@ -279,7 +279,7 @@ def solve_qp_daqp(
     for i in range(b):
         try:
             x, _, flag, _ = daqp.solve(H[i], f[i], A[i], upper[i], lower[i], sense.copy())
-        except Exception:  # noqa: BLE001 - a failing robot gets the braking fallback
+        except Exception:  # noqa: BLE001, S112 - a failing robot gets the braking fallback (ok False)
             continue
         if flag == 1 and np.isfinite(x).all():
             u[i], ok[i] = x[:n_u], True
