@@ -17,9 +17,9 @@ parameters ``M, m, u_prev, G, h`` only.
 
 Rollouts (collection, evaluation) need no gradient through the MPC. There the same QP goes, by
 default, to DAQP (``rollout_solver="daqp"``), a dual active-set solver for small dense QPs: it
-solves it to machine precision in tens of microseconds, about 10× faster than the layer's
-interior-point call (``benchmarks/mpc_solvers.py``). Whenever a gradient is asked for, the
-cvxpylayers layer solves it.
+solves it to machine precision in tens of microseconds; the module's forward pass is about 6×
+faster than through the layer's interior-point call (``benchmarks/mpc_solvers.py``). Whenever a
+gradient is asked for, the cvxpylayers layer solves it.
 """
 
 from __future__ import annotations
