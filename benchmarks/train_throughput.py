@@ -38,7 +38,8 @@ def run(mode: str, args) -> dict:
 
     torch.manual_seed(0)
     off = {k: False for k in ("detour", "guard") if getattr(args, f"no_{k}")}
-    cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1, **off)
+    cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1,
+                      ppo_threads=args.ppo_threads, **off)
     module = PPOModule(cfg)
     bucket: dict[str, float] = {}
     if mode == "sync":
@@ -95,6 +96,8 @@ def main(argv=None):
     p.add_argument("--modes", nargs="+", default=["sync", "multisync"])
     p.add_argument("--no-detour", action="store_true", help="train env without Formulation.detour")
     p.add_argument("--no-guard", action="store_true", help="pipeline without Formulation.guard")
+    p.add_argument("--ppo-threads", type=int, default=2,
+                   help="torch threads of the PPO update (TrainConfig.ppo_threads)")
     args = p.parse_args(argv)
     import torch
 

@@ -140,7 +140,26 @@ def test_ppo_update_changes_weights_and_reports_losses(batch_and_module):
     module.manual_backward = lambda loss: loss.backward()
     module.clip_gradients = lambda o, gradient_clip_val, gradient_clip_algorithm: \
         torch.nn.utils.clip_grad_norm_(module.networks.parameters(), gradient_clip_val)
-    logs = module.ppo_update(batch.clone())
+    seen = []
+    real_loss = module.loss
+
+    class _Spy(torch.nn.Module):  # records the torch threads the loss runs with
+        def forward(self, td):
+            seen.append(torch.get_num_threads())
+            return real_loss(td)
+
+    module.loss = _Spy()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        logs = module.ppo_update(batch.clone())
+        after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(threads)
+        module.loss = real_loss
+    assert module.cfg.ppo_threads == 2
+    assert seen and set(seen) == {2}  # PPO runs with cfg.ppo_threads ...
+    assert after == 1  # ... and the collector's setting comes back
     assert {"loss_objective", "loss_critic", "loss_entropy"} <= set(logs)
     assert all(math.isfinite(v) for v in logs.values())
     changed = any(not torch.equal(a, p) for a, p in zip(before, module.networks.parameters()))

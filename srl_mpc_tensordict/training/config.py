@@ -40,6 +40,8 @@ class TrainConfig:
             change); None = fresh networks.
         threads: torch threads of the main process (1: on 2 shared cores, intra-op threads of
             the tiny networks and the env ops cost more in contention than they gain).
+        ppo_threads: torch threads during the PPO update only (2: nothing else runs then, the
+            multisync workers wait for the next batch; 1.5× faster PPO on the 2 cores).
         lambda0_w_p, lambda0_w_u, lambda0_d_safe: initial λ of every robot (paper: 1.0, 1.0,
             0.2 m; manual_mpc's 0.01, 10.0, 0.2 m makes the untrained policy equal manual_mpc).
             Stored in the exported policy, so evaluation starts robots from the same λ.
@@ -93,6 +95,7 @@ class TrainConfig:
     experiment: str = "srl-mpc-train"
     run_name: str | None = None
     threads: int = 1
+    ppo_threads: int = 2
     init_from: str | None = None
     lambda0_w_p: float = 1.0
     lambda0_w_u: float = 1.0
@@ -107,7 +110,8 @@ class TrainConfig:
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
-                    "workers", "ckpt_every", "threads", "val_episodes", "val_robots")
+                    "workers", "ckpt_every", "threads", "ppo_threads", "val_episodes",
+                    "val_robots")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 1")

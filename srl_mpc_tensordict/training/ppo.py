@@ -190,7 +190,17 @@ class PPOModule(pl.LightningModule):
         return None
 
     def ppo_update(self, batch: TensorDictBase) -> dict:
-        """GAE + masked, per-slot-normalised advantages + ClipPPOLoss epochs; returns metrics."""
+        """GAE + masked, per-slot-normalised advantages + ClipPPOLoss epochs; returns metrics.
+
+        Runs with ``cfg.ppo_threads`` torch threads (collection is idle meanwhile)."""
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.cfg.ppo_threads)
+        try:
+            return self._ppo_update(batch)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _ppo_update(self, batch: TensorDictBase) -> dict:
         cfg = self.cfg
         opt = self.optimizers()
         with torch.no_grad():
