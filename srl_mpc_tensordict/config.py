@@ -157,15 +157,14 @@ class Formulation:
                              "in [0, 1.5) rad")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
+        optional = ("static_d_safe_m", "static_d_safe_range_m")  # None = off
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
                      "detour_margin_m", "detour_goal_shift_m", "detour_replan_m",
-                     "guard_margin_m"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"Formulation: {name}={getattr(self, name)} must be >= 0")
-        for name in ("static_d_safe_m", "static_d_safe_range_m"):
+                     "guard_margin_m", *optional):
             value = getattr(self, name)
             if value is not None and not value >= 0:
-                raise ValueError(f"Formulation: {name}={value} must be None (off) or >= 0 [m]")
+                allowed = "None (off) or >= 0" if name in optional else ">= 0"
+                raise ValueError(f"Formulation: {name}={value} must be {allowed}")
         if not self.detour_lookahead_m > 0:
             raise ValueError(f"Formulation: detour_lookahead_m={self.detour_lookahead_m} must be > 0")
 

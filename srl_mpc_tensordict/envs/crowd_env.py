@@ -579,6 +579,13 @@ class PolygonCrowdEnv(EnvBase):
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
                 torch.as_tensor(target))
 
+    def _neighbor_stopped(self, neighbor: torch.Tensor) -> torch.Tensor:
+        """``(B, N, K)`` whether each GSF neighbour slot holds an arrived or collided robot
+        (False for padding; obstacle parts are checked by index, ``neighbor >= N``)."""
+        b, n = self.batch_size[0], self.n_robots
+        stopped = (self._arrived | self._collided)[:, None, :].expand(b, n, n)
+        return torch.gather(stopped, 2, neighbor.clamp(0, n - 1)) & (neighbor >= 0) & (neighbor < n)
+
     def _moving_neighbor_ahead(self, gsf) -> torch.Tensor:
         """``(B, N)`` 1.0 where a moving robot neighbour (any neighbour, parked robots and obstacle
         parts included, with ``avoid_turn_static``) is within range and in front."""
@@ -586,8 +593,7 @@ class PolygonCrowdEnv(EnvBase):
         f = self.formulation
         is_robot = (gsf.neighbor >= 0) & (gsf.neighbor < n)
         idx = gsf.neighbor.clamp(0, n - 1)  # (B, N, K)
-        active = ~(self._arrived | self._collided)
-        moving = torch.gather(active[:, None, :].expand(b, n, n), 2, idx)
+        moving = ~self._neighbor_stopped(gsf.neighbor)
         pos = self._state[..., :2]
         head = torch.stack([torch.cos(self._state[..., 2]), torch.sin(self._state[..., 2])], -1)
         close = gsf.distance[..., 0] < f.avoid_turn_range_m
@@ -618,9 +624,7 @@ class PolygonCrowdEnv(EnvBase):
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                               obstacle_geoms=self._obstacle_geoms)
         ref_s, ref_u = self.reference(gsf, world_v)
-        idx = gsf.neighbor.clamp(0, n - 1)
-        stopped_nbr = torch.gather((~active)[:, None, :].expand(b, n, n), 2, idx)
-        static = (gsf.neighbor >= n) | ((gsf.neighbor >= 0) & stopped_nbr)
+        static = (gsf.neighbor >= n) | self._neighbor_stopped(gsf.neighbor)
         if f.static_d_safe_range_m is not None:
             # With a range, only robots that near their goals see their static neighbours so.
             near = (self._state[..., :2] - self._goal).norm(dim=-1) < f.static_d_safe_range_m

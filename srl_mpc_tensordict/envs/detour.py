@@ -172,22 +172,23 @@ class ParkedDetour:
                 and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
                 and (cached[1][s_node] >= 0 or s_node == g_node)):
             return cached[1]
-        limit = self._line_cost(self._clear[bi] < thr, (si, sj), (gi, gj))
+        limit = self._line_cost(self._clear[bi], thr, (si, sj), (gi, gj))
         _, pred = dijkstra(self._graph(bi, thr), indices=g_node, return_predecessors=True,
                            limit=limit * (1 + 1e-9) + 1e-9)
         self._fields[key] = (tag, pred)
         return pred
 
-    def _line_cost(self, inside: np.ndarray, a, b) -> float:
-        """Cost, in the grid graph, of the 8-connected grid line from cell ``a`` to cell ``b``
-        (``inside``: (size, size) bool cells that cost ``penalty``): a bound on the shortest."""
+    def _line_cost(self, clear: np.ndarray, thr: float, a, b) -> float:
+        """Cost, in the grid graph for clearance ``thr``, of the 8-connected grid line from cell
+        ``a`` to cell ``b`` (cells with ``clear`` < ``thr`` cost ``penalty``): a bound on the
+        shortest path."""
         n = max(abs(b[0] - a[0]), abs(b[1] - a[1]))
         if n == 0:
             return 0.0
         t = np.arange(n + 1) / n
         ci = np.rint(a[0] + t * (b[0] - a[0])).astype(np.int64)
         cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
-        cost = np.where(inside[ci, cj], self.penalty, 1.0)
+        cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
         step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
         return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
 

@@ -565,7 +565,8 @@ class SRLMPCModule(TensorDictModuleBase):
         return u, ok
 
     def _solve(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Batched solve that never raises: on an exception, retry robot by robot."""
+        """Batched solve that never raises. No gradient asked for (and ``rollout_solver`` daqp):
+        DAQP, robot by robot. Otherwise the layer; on an exception, retried robot by robot."""
         needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in params)
         if self.rollout_solver == "daqp" and not needs_grad:
             f = self.formulation
