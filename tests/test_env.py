@@ -300,3 +300,36 @@ def test_bad_reward_config_is_rejected():
         RewardConfig(barrier="nearest")
     with pytest.raises(ValueError, match="timeout=-1"):
         TrainConfig(reward_timeout=-1.0)
+
+
+def test_partial_training_reset_observes_as_a_full_observation():
+    """A training reset observes only the worlds it redrew; oracle: the full observation of every
+    world computed right after (GSFs, nearest distances and detour references included)."""
+    env = make_env("random_polygon", n_robots=12, num_envs=4, seed=3, mode="training")
+    base = env.base_env
+    assert base._detour is not None
+    checked, real_reset = [], base._reset
+
+    def reset(tensordict=None, **kw):
+        out = real_reset(tensordict, **kw)
+        if tensordict is not None and base._last_gsf is not None:
+            full = base._observe()
+            for key in out.keys(True, True):
+                if key in full.keys(True, True):
+                    torch.testing.assert_close(out.get(key), full.get(key), msg=str(key))
+            checked.append(tensordict.get(K.RESET).reshape(4, 12).any(1).sum().item())
+        return out
+
+    base._reset = reset
+
+    def go_to_goal(td):
+        state, goal = td.get((K.AGENTS, "state")), td.get((K.AGENTS, "goal"))
+        err = torch.atan2(goal[..., 1] - state[..., 1], goal[..., 0] - state[..., 0]) - state[..., 2]
+        err = torch.atan2(err.sin(), err.cos())
+        td.set(K.ACTION, torch.stack([1.0 * err.cos().clamp(min=0.0), 2.0 * err], -1))
+        return td
+
+    with torch.no_grad():
+        env.rollout(150, go_to_goal, break_when_any_done=False)
+    assert base._arrived.any() and base.stats["collisions"].sum() > 0
+    assert checked and min(checked) < 4, "no reset that left some worlds as they were"

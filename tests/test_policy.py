@@ -121,6 +121,75 @@ def test_inactive_frames_do_not_change_the_loss(batch_and_module):
     assert flatten_active(b).shape[0] == n_active < active.numel()
 
 
+def test_loss_runs_the_encoder_once_and_equals_the_full_critic_loss(batch_and_module):
+    """The loss's critic is the head on the actor's feature; oracle: ClipPPOLoss with the full
+    critic (encoder + head), which computes the encoder a second time."""
+    from torchrl.objectives import ClipPPOLoss
+
+    batch, module = batch_and_module
+    b = batch.clone()
+    with torch.no_grad():
+        module.gae(b)
+    data = flatten_active(b)
+    cfg = module.cfg
+    full = ClipPPOLoss(module.policy.actor, module.policy.critic, clip_epsilon=cfg.clip_epsilon,
+                       entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+                       normalize_advantage=False, functional=False)
+    full.set_keys(**{k: getattr(module.loss.tensor_keys, k) for k in (
+        "action", "sample_log_prob", "value", "advantage", "value_target")})
+    assert module.loss.critic_network is module.policy.critic[-1]
+    params = list(module.networks.parameters())
+    with torch.no_grad():  # off the zero-initialised actor output, so every weight has a gradient
+        saved = [p.clone() for p in params]
+        for p in params:
+            p.add_(0.05 * torch.randn_like(p))
+    calls = []
+    hook = module.networks.encoder.register_forward_hook(lambda *a: calls.append(1))
+    try:
+        results = []
+        for loss in (module.loss, full):
+            module.networks.zero_grad()
+            calls.clear()
+            torch.manual_seed(5)
+            out = loss(data.clone())
+            (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+            results.append((out, [p.grad.clone() for p in params], len(calls)))
+    finally:
+        hook.remove()
+        with torch.no_grad():
+            for p, v in zip(params, saved):
+                p.copy_(v)
+        module.networks.zero_grad()
+    (mine, g_mine, n_mine), (ref, g_ref, n_ref) = results
+    assert (n_mine, n_ref) == (1, 2)
+    for k in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(mine[k], ref[k])
+    for a, r in zip(g_mine, g_ref):
+        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-6)
+    assert any(g.abs().sum() > 0 for g in g_mine[:8])  # the encoder's weights get a gradient
+
+
+def test_checkpoint_from_before_the_head_only_critic_loads(batch_and_module):
+    """Lightning checkpoints whose loss critic held the encoder too still load strictly."""
+    _, module = batch_and_module
+    sd = module.state_dict()
+    old = {}
+    for k, v in sd.items():
+        if k.startswith("loss.critic_network.module."):
+            old["loss.critic_network.module.1.module." + k[len("loss.critic_network.module."):]] = v
+        else:
+            old[k] = v
+    for k, v in module.networks.encoder.state_dict().items():
+        old["loss.critic_network.module.0.module." + k] = v
+    ck = {"state_dict": old, "srl_mpc": {"frames_done": 7}}
+    fresh = PPOModule(module.cfg)
+    fresh.on_load_checkpoint(ck)
+    fresh.load_state_dict(ck["state_dict"], strict=True)
+    for (k, a), b in zip(fresh.state_dict().items(), sd.values()):
+        torch.testing.assert_close(a, b, msg=k)
+    assert fresh.frames_done == 7
+
+
 def test_ppo_update_changes_weights_and_reports_losses(batch_and_module):
     batch, module = batch_and_module
     before = [p.detach().clone() for p in module.networks.parameters()]

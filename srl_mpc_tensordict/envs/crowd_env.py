@@ -36,7 +36,7 @@ from torchrl.envs import EnvBase
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits
-from ..geometry.gsf import compute_gsf, nearest_and_contact, polygons_from_vertices
+from ..geometry.gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
 from .detour import ParkedDetour
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
@@ -174,6 +174,9 @@ class PolygonCrowdEnv(EnvBase):
                                      goal_shift_m=f.detour_goal_shift_m,
                                      replan_m=f.detour_replan_m)
                         if f.detour else None)
+        # The last observation's shapely and detour results, which a partial training reset
+        # reuses for the worlds it did not redraw (``_observe(worlds=...)``).
+        self._last_gsf = self._last_nearest = self._last_detour = None
         self._allow_done_after_reset = mode == "evaluation"
         self._make_spec()
 
@@ -341,7 +344,15 @@ class PolygonCrowdEnv(EnvBase):
         self._obstacle_geoms = (
             polygons_from_vertices(self._obstacles.numpy()) if self.n_obstacles else None
         )
-        out = self._observe()
+        changed = None
+        if self.mode == "training" and tensordict is not None and "_reset" not in tensordict.keys():
+            # A partial reset: TorchRL keeps the step's observation of every robot not reset
+            # (``_update_during_reset`` masks by ("agents", "_reset")), and the worlds in which
+            # nothing was redrawn are as the step left them, so only the redrawn worlds are
+            # observed again (the others repeat the step's shapely and detour results).
+            changed = world_mask.clone()
+            changed[respawn.any(1)] = True
+        out = self._observe(worlds=changed)
         zeros = torch.zeros(b, self.n_robots, 1, dtype=torch.bool)
         if self.mode == "training":
             for key in (K.DONE, K.TERMINATED, K.TRUNCATED):
@@ -464,11 +475,19 @@ class PolygonCrowdEnv(EnvBase):
         pad = lambda x: torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)
         return torch.cat([pad(world_v), pad(self._obstacles)], 1)
 
-    def _nearest(self, world_v: torch.Tensor):
-        geoms = polygons_from_vertices(world_v.numpy())
+    def _nearest(self, world_v: torch.Tensor, worlds: torch.Tensor | None = None):
+        """``(B, N)`` distance to the nearest object [m] and contact; with ``worlds`` ((B,) bool)
+        only those worlds are computed (the others are inf / False)."""
+        if worlds is None:
+            geoms = polygons_from_vertices(world_v.numpy())
+            rows = None
+        else:
+            geoms = np.empty(world_v.shape[:2], dtype=object)
+            geoms[worlds.numpy()] = polygons_from_vertices(world_v[worlds].numpy())
+            rows = worlds[:, None].expand(-1, self.n_robots)
         if self.n_obstacles:
             geoms = np.concatenate([geoms, self._obstacle_geoms], 1)
-        return nearest_and_contact(self._all_world_vertices(world_v), geoms, self.n_robots)
+        return nearest_and_contact(self._all_world_vertices(world_v), geoms, self.n_robots, rows)
 
     def nominal(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current states propagated with the last applied control; stopped robots stay still.
@@ -491,8 +510,8 @@ class PolygonCrowdEnv(EnvBase):
                                       dt * u[..., k, 0] * torch.sin(x[..., 2]), dt * u[..., k, 1]], -1))
         return torch.stack(s, 2), u
 
-    def reference(self, gsf=None, world_v: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    def reference(self, gsf=None, world_v: torch.Tensor | None = None,
+                  worlds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Path-tracking reference for k = 1..T (states) and k = 0..T−1 (controls), SPEC §4.
 
         ``Formulation.reference == "path"``: points advance v_ref·Δt per step along the start→goal
@@ -503,7 +522,9 @@ class PolygonCrowdEnv(EnvBase):
         ``detour``: a robot whose line to the goal is blocked by stopped robots or obstacle parts
         gets reference points from its position towards an aim point along a path round them
         (``envs/detour.py``, either reference); the taper measures the straight distance to the
-        goal, or to the shifted goal of ``detour_goal_shift_m``.
+        goal, or to the shifted goal of ``detour_goal_shift_m``. ``worlds`` ((B,) bool): plan
+        detours in those worlds only and repeat the last call's aim points elsewhere (the env's
+        partial resets).
 
         Returns:
             states ``(B, N, T, 3)`` and controls ``(B, N, T, 2)`` (float64).
@@ -529,7 +550,7 @@ class PolygonCrowdEnv(EnvBase):
             line_start = origin + s0[..., None] * direction if f.reference == "path" else None
             if world_v is None:
                 world_v = to_world(self._foot, self._state)
-            used, aim_dir, target = self._detour_direction(world_v, line_start)
+            used, aim_dir, target = self._detour_direction(world_v, line_start, worlds)
             if used.any():
                 goal_pt = torch.where(used[..., None], target, goal_pt)
                 # A blocked robot's reference starts at its position and heads for the aim point.
@@ -564,17 +585,25 @@ class PolygonCrowdEnv(EnvBase):
         controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
         return states, controls
 
-    def _detour_direction(self, world_v: torch.Tensor, line_start: torch.Tensor | None = None
+    def _detour_direction(self, world_v: torch.Tensor, line_start: torch.Tensor | None = None,
+                          worlds: torch.Tensor | None = None
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, N) bool robots that need a detour, (B, N, 2) unit directions to their aim points and
-        (B, N, 2) the (possibly shifted) goals their references end at."""
+        (B, N, 2) the (possibly shifted) goals their references end at. With ``worlds`` ((B,)
+        bool) only those worlds are planned; the others repeat the previous call's answer."""
         stopped = (self._arrived | self._collided)
         pos = self._state[..., :2]
         aim, target, used = self._detour.aim(
             pos.numpy(), self._goal.numpy(),
             (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
             (~stopped).numpy(), stopped.numpy(), world_v.numpy(), self._obstacle_geoms,
-            None if line_start is None else line_start.numpy())
+            None if line_start is None else line_start.numpy(),
+            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist())
+        if worlds is not None:
+            keep = ~worlds.numpy()
+            last_aim, last_target, last_used = self._last_detour
+            aim[keep], target[keep], used[keep] = last_aim[keep], last_target[keep], last_used[keep]
+        self._last_detour = (aim, target, used)
         to_aim = torch.as_tensor(aim) - pos
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
                 torch.as_tensor(target))
@@ -606,24 +635,43 @@ class PolygonCrowdEnv(EnvBase):
         ahead = ((nbr_pos - pos[:, :, None]) * head[:, :, None]).sum(-1) > 0
         return (is_robot & moving & close & ahead).any(-1).double()
 
-    def _observe(self, world_v=None, nearest=None) -> TensorDictBase:
+    def _observe(self, world_v=None, nearest=None, worlds: torch.Tensor | None = None
+                 ) -> TensorDictBase:
+        """The observation of every world. ``worlds`` ((B,) bool, training resets only): the
+        worlds whose state changed since the last call; the shapely queries and detour plans of
+        the others are taken from that call (they would give the same answer)."""
         b, n = self.batch_size[0], self.n_robots
         f = self.formulation
+        if worlds is not None and (self.observation_noise is not None or self._last_gsf is None):
+            worlds = None
         if world_v is None:
             world_v = to_world(self._foot, self._state)
         if nearest is None:
-            nearest, _ = self._nearest(world_v)
+            nearest, _ = self._nearest(world_v, worlds)
+            if worlds is not None:
+                nearest = torch.where(worlds[:, None], nearest, self._last_nearest)
         nom_s, nom_u = self.nominal()
         active = ~(self._arrived | self._collided)
         robot_world = to_world(self._foot[:, :, None], nom_s)
         if self.observation_noise is not None:
             gsf = self.observation_noise(self, robot_world, nom_s, active)
         else:
+            robot_geoms = None
+            if worlds is not None:
+                robot_geoms = np.empty(robot_world.shape[:3], dtype=object)
+                robot_geoms[worlds.numpy()] = polygons_from_vertices(robot_world[worlds].numpy())
             gsf = compute_gsf(robot_world, self._foot, nom_s,
-                              self._obstacles if self.n_obstacles else None, active,
+                              self._obstacles if self.n_obstacles else None,
+                              active if worlds is None else active & worlds[:, None],
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                              obstacle_geoms=self._obstacle_geoms)
-        ref_s, ref_u = self.reference(gsf, world_v)
+                              robot_geoms=robot_geoms, obstacle_geoms=self._obstacle_geoms)
+            if worlds is not None:
+                last, w = self._last_gsf, worlds
+                gsf = GSF(torch.where(w[:, None, None], gsf.neighbor, last.neighbor),
+                          torch.where(w[:, None, None, None, None], gsf.direction, last.direction),
+                          torch.where(w[:, None, None, None], gsf.distance, last.distance))
+        self._last_gsf, self._last_nearest = gsf, nearest
+        ref_s, ref_u = self.reference(gsf, world_v, worlds)
         static = (gsf.neighbor >= n) | self._neighbor_stopped(gsf.neighbor)
         if f.static_d_safe_range_m is not None:
             # With a range, only robots that near their goals see their static neighbours so.

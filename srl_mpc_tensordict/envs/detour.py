@@ -214,8 +214,8 @@ class ParkedDetour:
 
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
-            stopped: np.ndarray, robot_vertices: np.ndarray, obstacle_polys=None, line_start=None
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            stopped: np.ndarray, robot_vertices: np.ndarray, obstacle_polys=None, line_start=None,
+            worlds=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Aim points for the reference.
 
         Args:
@@ -227,7 +227,8 @@ class ParkedDetour:
             obstacle_polys: (B, M) shapely obstacle parts or None; line_start: (B, N, 2) where
             the line the reference follows starts, if not at the robot (the path reference's
             projection onto its start → goal line): a robot also counts as blocked when that
-            line is.
+            line is; worlds: indices of the worlds to plan (default all; the others get the
+            plain goal).
 
         Returns:
             aim (B, N, 2) [m] (the goal where no detour is needed), target (B, N, 2) the goal the
@@ -236,7 +237,7 @@ class ParkedDetour:
         """
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
-        for bi in range(self.b):
+        for bi in range(self.b) if worlds is None else worlds:
             key = stopped[bi].tobytes()
             if self._key[bi] != key:
                 self.reset([bi])

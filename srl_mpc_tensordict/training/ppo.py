@@ -118,8 +118,13 @@ class PPOModule(pl.LightningModule):
         self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
                                           self.networks, cfg.solver,
                                           rollout_solver=cfg.rollout_solver)
+        # The loss's critic is the head alone: it reads the encoder feature that the actor wrote
+        # into the same minibatch (ClipPPOLoss evaluates the policy before the critic), so the
+        # shared encoder runs once per minibatch, not twice. This is the shared-trunk form that
+        # ClipPPOLoss documents; the loss and its gradient are those of the full critic (tested).
+        # GAE still uses the full critic.
         self.loss = ClipPPOLoss(
-            self.policy.actor, self.policy.critic, clip_epsilon=cfg.clip_epsilon,
+            self.policy.actor, self.policy.critic[-1], clip_epsilon=cfg.clip_epsilon,
             entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
             normalize_advantage=False, functional=False,
         )
@@ -303,6 +308,15 @@ class PPOModule(pl.LightningModule):
         }
 
     def on_load_checkpoint(self, checkpoint):
+        # Checkpoints written before the loss's critic became the head alone hold the encoder
+        # a third time under loss.critic_network.module.0 (a copy of networks.encoder).
+        sd = checkpoint.get("state_dict", {})
+        head = "loss.critic_network.module.1."
+        if any(k.startswith(head) for k in sd):
+            for k in [k for k in sd if k.startswith("loss.critic_network.module.")]:
+                v = sd.pop(k)
+                if k.startswith(head):
+                    sd["loss.critic_network." + k[len(head):]] = v
         st = checkpoint.get("srl_mpc", {})
         self.frames_done = int(st.get("frames_done", 0))
         self.batches_done = int(st.get("batches_done", 0))
