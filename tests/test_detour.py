@@ -305,3 +305,47 @@ def test_a_path_is_planned_again_only_when_the_clearance_moves_beyond_replan_m()
     assert short[node(near)] >= 0 and short[node(far)] < 0
     again = planner._field(0, 0, np.array([8.0, 5.0]), 0.2, far)
     assert again is not short and again[node(far)] >= 0
+
+
+def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_line_bound():
+    """When the static set changes, the search stops at the robot's previous path (re-costed);
+    a robot that then leaves that region gets the field the line's bound gives. Oracle: scipy's
+    unbounded Dijkstra on the same graph (identical chains from the robot's cell)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    wall = _wall_world()
+    extra = _boxes([(6.5, 8.5)])  # parks later, away from the path round the wall's south end
+    planner = ParkedDetour(1, 7, margin_m=MARGIN)
+    shapes = np.concatenate([_vertices(wall), _vertices(extra)[:, 1:]], 1)
+    pos = np.zeros((1, 7, 2))
+    pos[0, 0] = (3.5, 5.0)
+    goal = pos.copy()
+    goal[0, 0] = (8.0, 5.0)
+    radius = np.full((1, 7), RADIUS)
+    stopped = np.array([[False] + [True] * 5 + [False]])
+    planner.aim(pos, goal, radius, ~stopped, stopped, shapes)
+    first = planner._fields[(0, 0)]
+    assert first[3] == first[2]  # no previous path: the line's bound
+    stopped[0, 6] = True
+    planner.aim(pos, goal, radius, ~stopped, stopped, shapes)
+    tag, pred, line, limit = planner._fields[(0, 0)]
+    assert tag[0] != first[0][0] and limit < line  # planned again, stopped sooner
+    thr = tag[2]
+    g_node = int(planner._cells(goal[0, 0]) @ [planner.size, 1])
+    _, full = dijkstra(planner._graph(0, thr), indices=g_node, return_predecessors=True)
+
+    def chain(p, start):
+        node = int(planner._cells(start) @ [planner.size, 1])
+        out = [node]
+        while p[node] >= 0:
+            node = int(p[node])
+            out.append(node)
+        return out
+
+    assert chain(pred, pos[0, 0]) == chain(full, pos[0, 0])
+    far = np.array([0.5, 9.5])  # beyond the shorter search, within the line's
+    assert pred[int(planner._cells(far) @ [planner.size, 1])] < 0
+    extended = planner._field(0, 0, goal[0, 0], thr, far)
+    assert planner._fields[(0, 0)][3] == line
+    assert chain(extended, far) == chain(full, far)
+    np.testing.assert_array_equal(extended[pred >= 0], pred[pred >= 0])

@@ -36,6 +36,8 @@ at the aim point.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import shapely
 from scipy import ndimage
@@ -46,6 +48,11 @@ from ..geometry.gsf import polygons_from_vertices
 
 # 8-connected grid moves (the four forward ones; edges are added both ways).
 _MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
+
+
+# Relative (and absolute, in metres) room above a known path's cost at which a re-plan's search
+# stops first (``ParkedDetour._field``).
+_SLACK = 0.2
 
 
 class ParkedDetour:
@@ -111,11 +118,14 @@ class ParkedDetour:
             self._key = [None] * self.b
             self._clear = [None] * self.b
             self._fields: dict = {}
+            self._previous: dict = {}
         for bi in worlds:
             self._key[bi] = None
             self._clear[bi] = None
             for k in [k for k in self._fields if k[0] == bi]:
                 del self._fields[k]
+            for k in [k for k in self._previous if k[0] == bi]:
+                del self._previous[k]
 
     # ------------------------------------------------------------------ maps
     def _cells(self, xy: np.ndarray) -> np.ndarray:
@@ -161,7 +171,14 @@ class ParkedDetour:
         Dijkstra stops at the cost of one known path from ``start``'s cell (the grid line to the
         goal): every cell on the shortest path from there costs less, so the path is the one the
         full search finds (up to ties). A cached field whose search did not reach the robot's
-        current cell is searched again."""
+        current cell is searched again.
+
+        The search first stops sooner, at the robot's previous path (planned for another
+        clearance or static set) re-costed now, with ``_SLACK`` to spare, when that is below the
+        line's cost. A cached field from such a search that does not reach the robot's cell is
+        first searched on to the line's cost, with the clearance it was planned for: so every
+        field the planner uses equals the one the line's bound gives.
+        """
         key = (bi, i)
         cached = self._fields.get(key)
         tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
@@ -169,13 +186,29 @@ class ParkedDetour:
         gi, gj = self._cells(goal)
         s_node, g_node = si * self.size + sj, gi * self.size + gj
         if (cached is not None and cached[0][:2] == tag[:2]
-                and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
-                and (cached[1][s_node] >= 0 or s_node == g_node)):
-            return cached[1]
-        limit = self._line_cost(self._clear[bi], thr, (si, sj), (gi, gj))
+                and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9):
+            if cached[1][s_node] >= 0 or s_node == g_node:
+                return cached[1]
+            if cached[3] < cached[2]:  # searched to the previous path only: on to the line
+                pred = self._search(bi, cached[0][2], g_node, cached[2])
+                self._fields[key] = (cached[0], pred, cached[2], cached[2])
+                if pred[s_node] >= 0:
+                    return pred
+        line = self._line_cost(self._clear[bi], thr, (si, sj), (gi, gj))
+        limit = line
+        previous = cached if cached is not None else self._previous.pop(key, None)
+        if previous is not None and previous[0][1] == tag[1]:
+            known = self._path_cost(previous[1], self._clear[bi], thr, s_node, g_node)
+            limit = min(line, known * (1 + _SLACK) + _SLACK)
+        pred = self._search(bi, thr, g_node, limit)
+        self._fields[key] = (tag, pred, line, limit)
+        return pred
+
+    def _search(self, bi: int, thr: float, g_node: int, limit: float) -> np.ndarray:
+        """scipy's Dijkstra on world ``bi``'s grid graph for clearance ``thr``, rooted at
+        ``g_node`` and stopped at cost ``limit``: the predecessor field."""
         _, pred = dijkstra(self._graph(bi, thr), indices=g_node, return_predecessors=True,
                            limit=limit * (1 + 1e-9) + 1e-9)
-        self._fields[key] = (tag, pred)
         return pred
 
     def _line_cost(self, clear: np.ndarray, thr: float, a, b) -> float:
@@ -188,6 +221,22 @@ class ParkedDetour:
         t = np.arange(n + 1) / n
         ci = np.rint(a[0] + t * (b[0] - a[0])).astype(np.int64)
         cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
+        cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
+        step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
+        return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
+
+    def _path_cost(self, pred: np.ndarray, clear: np.ndarray, thr: float, s_node: int,
+                   g_node: int) -> float:
+        """Cost, in the grid graph for clearance ``thr`` over ``clear``, of the path the
+        predecessor field ``pred`` gives from ``s_node`` to ``g_node`` (inf if it gives none)."""
+        nodes, node = [s_node], s_node
+        while node != g_node:
+            node = int(pred[node])
+            if node < 0 or len(nodes) > pred.size:
+                return math.inf
+            nodes.append(node)
+        cells = np.array(nodes)
+        ci, cj = cells // self.size, cells % self.size
         cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
         step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
         return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
@@ -240,7 +289,11 @@ class ParkedDetour:
         for bi in range(self.b) if worlds is None else worlds:
             key = stopped[bi].tobytes()
             if self._key[bi] != key:
+                # The static set changed: every path is planned again, but the robots' last
+                # paths still bound the new searches (``_field``).
+                previous = {k: v for k, v in self._fields.items() if k[0] == bi and k[1] != "graph"}
                 self.reset([bi])
+                self._previous.update(previous)
                 self._key[bi] = key
                 polys = polygons_from_vertices(robot_vertices[bi][stopped[bi]])
                 obst = None if obstacle_polys is None else obstacle_polys[bi]
@@ -262,14 +315,18 @@ class ParkedDetour:
                 target[bi, idx] = goals
                 aim[bi, idx] = goals
                 used[bi, idx] |= shifted
-            blocked = self._blocked(clear, pos[bi, idx], goals, thr)
-            if line_start is not None:
-                blocked |= self._blocked(clear, line_start[bi, idx], goals, thr)
-            for e in np.nonzero(blocked)[0]:
-                i, g, t = idx[e], goals[e], float(thr[e])
-                aim[bi, i] = self._aim_one(self._field(bi, i, g, t, pos[bi, i]), clear, pos[bi, i],
-                                           g, t)
-                used[bi, i] = True
+            if line_start is None:
+                blocked = self._blocked(clear, pos[bi, idx], goals, thr)
+            else:  # both lines in one call (each segment is sampled on its own)
+                both = self._blocked(clear, np.concatenate([pos[bi, idx], line_start[bi, idx]]),
+                                     np.concatenate([goals, goals]), np.concatenate([thr, thr]))
+                blocked = both[:idx.size] | both[idx.size:]
+            es = np.nonzero(blocked)[0]
+            if not es.size:
+                continue
+            fields = [self._field(bi, idx[e], goals[e], float(thr[e]), pos[bi, idx[e]]) for e in es]
+            aim[bi, idx[es]] = self._aim_many(fields, clear, pos[bi, idx[es]], goals[es], thr[es])
+            used[bi, idx[es]] = True
         return aim, target, used
 
     def _shift_goal(self, clear: np.ndarray, g: np.ndarray, thr: float) -> np.ndarray:
@@ -292,30 +349,54 @@ class ParkedDetour:
         best = np.nonzero(c >= c.max() - 1e-12)[0]
         return pts[best[np.argmin(off[best])]]
 
-    def _aim_one(self, pred: np.ndarray, clear: np.ndarray, p: np.ndarray, g: np.ndarray,
-                 thr: float) -> np.ndarray:
-        ci, cj = self._cells(p)
-        node = int(ci * self.size + cj)
-        path = []
-        for _ in range(int(np.ceil(self.lookahead / self.cell))):
-            node = int(pred[node])
-            if node < 0:  # the goal cell (or cut off, which the finite costs rule out)
-                break
-            path.append(node)
-        if not path:
-            return g.copy()
-        cells = np.array(path)
-        pts = self.lo + self.cell * np.stack([cells // self.size, cells % self.size], -1)
-        gi, gj = self._cells(g)
-        if path[-1] == gi * self.size + gj:
-            pts = pts.astype(np.float64)
-            pts[-1] = g
+    def _aim_many(self, preds: list, clear: np.ndarray, ps: np.ndarray, gs: np.ndarray,
+                  thrs: np.ndarray) -> np.ndarray:
+        """(E, 2) aim points of E robots of one world at ``ps`` heading for ``gs`` with needed
+        clearances ``thrs``, each along its own field ``preds[e]``: the farthest point of the
+        first ``lookahead_m`` of its path that is in sight.
+
+        The sight checks of all robots go through one ``_blocked`` call per stage (each segment
+        is sampled on its own, so this is the per-robot answer)."""
+        out = gs.copy()
+        paths, rows = [], []
+        steps = int(np.ceil(self.lookahead / self.cell))
+        for e, pred in enumerate(preds):
+            ci, cj = self._cells(ps[e])
+            node = int(ci * self.size + cj)
+            path = []
+            for _ in range(steps):
+                node = int(pred[node])
+                if node < 0:  # the goal cell (or cut off, which the finite costs rule out)
+                    break
+                path.append(node)
+            if not path:
+                continue
+            cells = np.array(path)
+            pts = (self.lo + self.cell * np.stack([cells // self.size, cells % self.size], -1)
+                   ).astype(np.float64)
+            gi, gj = self._cells(gs[e])
+            if path[-1] == gi * self.size + gj:
+                pts[-1] = gs[e]
+            paths.append(pts)
+            rows.append(e)
+        if not rows:
+            return out
+        rows = np.array(rows)
         # The farthest path point in sight; none in sight (the robot is in a corner of the
         # margin): half a metre along the path, which itself keeps out of the margin. The
-        # farthest point alone is checked first: in open space it is in sight, and the answer is
-        # the same as checking every point.
-        if not self._blocked(clear, p, pts[-1:], thr)[0]:
-            return pts[-1]
-        free = ~self._blocked(clear, p, pts, thr)
-        k = int(np.nonzero(free)[0].max()) if free.any() else min(len(pts), self._near) - 1
-        return pts[k]
+        # farthest points alone are checked first: in open space they are in sight, and the
+        # answer is the same as checking every point.
+        far_blocked = self._blocked(clear, ps[rows], np.stack([q[-1] for q in paths]), thrs[rows])
+        for r, pts in zip(rows[~far_blocked], [q for q, b in zip(paths, far_blocked) if not b]):
+            out[r] = pts[-1]
+        again = np.nonzero(far_blocked)[0]
+        if again.size:
+            counts = [len(paths[a]) for a in again]
+            starts = np.repeat(ps[rows[again]], counts, axis=0)
+            free = ~self._blocked(clear, starts, np.concatenate([paths[a] for a in again]),
+                                  np.repeat(thrs[rows[again]], counts))
+            for a, f in zip(again, np.split(free, np.cumsum(counts)[:-1])):
+                pts = paths[a]
+                k = int(np.nonzero(f)[0].max()) if f.any() else min(len(pts), self._near) - 1
+                out[rows[a]] = pts[k]
+        return out
