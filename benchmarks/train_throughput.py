@@ -39,7 +39,7 @@ def run(mode: str, args) -> dict:
     torch.manual_seed(0)
     off = {k: False for k in ("detour", "guard") if getattr(args, f"no_{k}")}
     cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1,
-                      ppo_threads=args.ppo_threads, **off)
+                      ppo_threads=args.ppo_threads, workers=args.workers, **off)
     module = PPOModule(cfg)
     bucket: dict[str, float] = {}
     if mode == "sync":
@@ -96,6 +96,8 @@ def main(argv=None):
     p.add_argument("--modes", nargs="+", default=["sync", "multisync"])
     p.add_argument("--no-detour", action="store_true", help="train env without Formulation.detour")
     p.add_argument("--no-guard", action="store_true", help="pipeline without Formulation.guard")
+    p.add_argument("--workers", type=int, default=2,
+                   help="multisync worker processes (TrainConfig.workers)")
     p.add_argument("--ppo-threads", type=int, default=2,
                    help="torch threads of the PPO update (TrainConfig.ppo_threads)")
     args = p.parse_args(argv)
@@ -104,7 +106,8 @@ def main(argv=None):
     torch.set_num_threads(1)
     results = [run(m, args) for m in args.modes]
     off = [k for k in ("detour", "guard") if getattr(args, f"no_{k}")]
-    print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector, median of "
+    print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector "
+          f"({args.workers} multisync workers), median of "
           f"{args.batches} batches, default formulation"
           f"{' without ' + ' and '.join(off) if off else ''}\n")
     print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
