@@ -345,7 +345,9 @@ class PolygonCrowdEnv(EnvBase):
             polygons_from_vertices(self._obstacles.numpy()) if self.n_obstacles else None
         )
         changed = None
-        if self.mode == "training" and tensordict is not None and "_reset" not in tensordict.keys():
+        # (``keys()``: a TensorDict has no ``in``.)
+        partial = tensordict is not None and "_reset" not in tensordict.keys()  # noqa: SIM118
+        if self.mode == "training" and partial:
             # A partial reset: TorchRL keeps the step's observation of every robot not reset
             # (``_update_during_reset`` masks by ("agents", "_reset")), and the worlds in which
             # nothing was redrawn are as the step left them, so only the redrawn worlds are
