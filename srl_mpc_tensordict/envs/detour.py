@@ -221,9 +221,7 @@ class ParkedDetour:
         t = np.arange(n + 1) / n
         ci = np.rint(a[0] + t * (b[0] - a[0])).astype(np.int64)
         cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
-        cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
-        step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
-        return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
+        return self._chain_cost(clear, thr, ci, cj)
 
     def _path_cost(self, pred: np.ndarray, clear: np.ndarray, thr: float, s_node: int,
                    g_node: int) -> float:
@@ -236,7 +234,11 @@ class ParkedDetour:
                 return math.inf
             nodes.append(node)
         cells = np.array(nodes)
-        ci, cj = cells // self.size, cells % self.size
+        return self._chain_cost(clear, thr, cells // self.size, cells % self.size)
+
+    def _chain_cost(self, clear: np.ndarray, thr: float, ci: np.ndarray, cj: np.ndarray) -> float:
+        """Cost of the chain of adjacent cells (ci, cj), with the grid graph's edge weights:
+        length × the mean of the two cells' costs (``penalty`` below ``thr``, else 1)."""
         cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
         step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
         return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
