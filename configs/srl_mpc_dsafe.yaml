@@ -21,6 +21,10 @@ n_robots: 20
 num_envs: 4
 collector: multisync
 workers: 2
+# 2 workers × 13 steps × 4 worlds × 20 robots = 2,080 frames and 2 minibatches per PPO batch,
+# as when these weights were trained (frames_per_batch then counted per worker: 1000).
+frames_per_batch: 2000
+minibatch: 1000
 val_robots: 20
 val_episodes: 32
 val_every: 150

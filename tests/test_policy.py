@@ -30,7 +30,9 @@ from srl_mpc_tensordict.training.ppo import (
 @pytest.fixture(scope="module")
 def batch_and_module():
     torch.manual_seed(0)
-    cfg = TrainConfig(n_robots=6, num_envs=2, frames_per_batch=240, minibatch=120, val_every=0)
+    # One in-process collector: the loss tests need one batch, not the default two workers.
+    cfg = TrainConfig(n_robots=6, num_envs=2, frames_per_batch=240, minibatch=120, val_every=0,
+                      collector="sync")
     module = PPOModule(cfg)
     col = module.make_collector()
     batch = next(iter(col))
@@ -272,11 +274,14 @@ def test_train_config_cli_and_validation(tmp_path):
     cfg = config_from_args(args, str(tmp_path / "c.yaml"))
     assert (cfg.frames, cfg.num_envs, cfg.n_robots) == (5000, 3, 7)
     assert cfg.robot_frames_per_batch >= cfg.frames_per_batch
+    assert TrainConfig().collector == "multisync"
     multi = TrainConfig(collector="multisync", workers=2, frames=10**6)
     sync = TrainConfig(collector="sync", frames=10**6)
-    # A multisync batch holds one chunk per worker: half as many batches for the same frames.
-    assert multi.robot_frames_per_batch == 2 * sync.robot_frames_per_batch
-    assert multi.total_batches == -(-sync.total_batches // 2)
+    # frames_per_batch counts the PPO batch, whichever the collector: 2 workers × 5 steps × 8
+    # worlds × 15 robots = 1200 and 9 steps × 120 = 1080 (the least whole steps ≥ 1000).
+    assert (multi.steps_per_batch, multi.robot_frames_per_batch) == (5, 1200)
+    assert (sync.steps_per_batch, sync.robot_frames_per_batch) == (9, 1080)
+    assert multi.total_batches == -(-10**6 // 1200)
     (tmp_path / "bad.yaml").write_text("framez: 1\n")
     with pytest.raises(ValueError, match="framez"):
         config_from_args(p.parse_args([]), str(tmp_path / "bad.yaml"))

@@ -25,6 +25,23 @@ def _train(tmp_path, *extra, **popen):
                             stderr=subprocess.STDOUT, text=True, **popen), uri
 
 
+def _children(pid: int) -> list[int]:
+    """Child pids of ``pid`` (Linux /proc)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie counts as gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 def test_sigkill_then_resume_continues_the_same_mlflow_run(tmp_path):
     proc, uri = _train(tmp_path)
     ckpts = tmp_path / "out" / "checkpoints"
@@ -36,8 +53,16 @@ def test_sigkill_then_resume_continues_the_same_mlflow_run(tmp_path):
     assert proc.poll() is None, f"training ended before it could be killed:\n{proc.stdout.read()}"
     assert list(ckpts.glob("batch*.ckpt")), "no checkpoint written within 240 s"
     time.sleep(1.0)
+    # The default collector is a 2-process MultiSyncCollector: its workers (and multiprocessing's
+    # resource tracker) must not outlive a killed trainer.
+    children = _children(proc.pid)
+    assert len(children) >= 2, f"expected multisync worker processes, found {children}"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(c) for c in children):
+        time.sleep(0.5)
+    assert not [c for c in children if _alive(c)], "collector workers outlived the killed trainer"
     state = torch.load(ckpts / "last.ckpt", map_location="cpu", weights_only=False)["srl_mpc"]
     killed_at = state["frames_done"]
     assert 0 < killed_at < 2400
