@@ -39,7 +39,7 @@ def run(mode: str, args) -> dict:
     torch.manual_seed(0)
     off = {k: False for k in ("detour", "guard") if getattr(args, f"no_{k}")}
     cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1,
-                      frames_per_batch=args.frames_per_batch,
+                      frames_per_batch=args.frames_per_batch, minibatch=args.minibatch,
                       ppo_threads=args.ppo_threads, workers=args.workers, **off)
     module = PPOModule(cfg)
     bucket: dict[str, float] = {}
@@ -96,7 +96,8 @@ def main(argv=None):
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--modes", nargs="+", default=["sync", "multisync"])
     p.add_argument("--frames-per-batch", type=int, default=1000,
-                   help="TrainConfig.frames_per_batch (per collector process for multisync)")
+                   help="TrainConfig.frames_per_batch (the PPO batch, from all workers)")
+    p.add_argument("--minibatch", type=int, default=500, help="TrainConfig.minibatch")
     p.add_argument("--no-detour", action="store_true", help="train env without Formulation.detour")
     p.add_argument("--no-guard", action="store_true", help="pipeline without Formulation.guard")
     p.add_argument("--workers", type=int, default=2,

@@ -87,7 +87,7 @@ class TrainConfig:
     formulation: str = "default"
     solver: str = "moreau"
     rollout_solver: str = "daqp"
-    val_every: int = 200
+    val_every: int = 400
     val_episodes: int = 16
     val_robots: int = 15
     val_seed: int = 1000
