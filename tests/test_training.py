@@ -103,3 +103,78 @@ def test_bad_config_is_rejected(tmp_path, flag):
                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert flag.split("=")[0][2:] in proc.stderr
+
+
+class _HangingCollector:
+    """Stands in for a TorchRL collector: yields ``good`` batches, then blocks for good on a
+    pipe read, as the stalled multisync run did. With ``hang_weights`` its weight update blocks
+    the same way. ``procs`` are real processes, as a MultiSyncCollector's workers."""
+
+    def __init__(self, tag, good, hang_weights=False, procs=()):
+        self.tag, self.good, self.hang_weights, self.procs = tag, good, hang_weights, list(procs)
+        self._r, self._w = os.pipe()  # nothing is ever written: a read blocks
+        self.shut = False
+
+    def __iter__(self):
+        for i in range(self.good):
+            yield (self.tag, i)
+        os.read(self._r, 1)
+
+    def update_policy_weights_(self):
+        if self.hang_weights:
+            os.read(self._r, 1)
+
+    def shutdown(self):
+        self.shut = True
+
+
+def test_watchdog_replaces_a_stalled_collector_and_gives_up_after_max_rebuilds():
+    import multiprocessing as mp
+
+    from srl_mpc_tensordict.training.ppo import CollectorDataset, CollectorStalled
+
+    worker = mp.get_context("spawn").Process(target=time.sleep, args=(120,), daemon=True)
+    worker.start()
+    made = []
+
+    def make(rebuild):
+        made.append(_HangingCollector(rebuild, good=2, procs=[worker] if rebuild == 0 else []))
+        return made[-1]
+
+    ds = CollectorDataset(make, stall_s=0.3, max_rebuilds=2)
+    got, t0 = [], time.time()
+    with pytest.raises(CollectorStalled, match="collecting a batch took longer than 0.3 s, after 2"):
+        for item in ds:
+            got.append(item)
+    assert time.time() - t0 < 20
+    # Two batches from each collector; each stall gives a fresh one (its own rebuild index).
+    assert got == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    assert ds.rebuilds == 2 and all(c.shut for c in made)
+    worker.join(5)
+    assert not worker.is_alive(), "the stalled collector's worker must be killed"
+
+
+def test_watchdog_replaces_a_collector_whose_weight_update_stalls():
+    from srl_mpc_tensordict.training.config import TrainConfig
+    from srl_mpc_tensordict.training.ppo import CollectorDataset
+
+    made = []
+
+    def make(rebuild):
+        made.append(_HangingCollector(rebuild, good=5, hang_weights=rebuild == 0))
+        return made[-1]
+
+    ds = CollectorDataset(make, stall_s=0.3)
+    it = iter(ds)
+    assert next(it) == (0, 0)
+    t0 = time.time()
+    ds.update_weights()  # blocks on the pipe until the watchdog fires
+    assert time.time() - t0 < 5
+    assert next(it) == (1, 0) and ds.rebuilds == 1 and made[0].shut
+    ds.update_weights()  # the new collector takes weights at once
+    assert next(it) == (1, 1) and ds.rebuilds == 1
+    # Off: the same collector would block; here it only yields.
+    off = CollectorDataset(lambda r: _HangingCollector(r, good=1), stall_s=0)
+    assert next(iter(off)) == (0, 0)
+    with pytest.raises(ValueError, match="collect_timeout_s=-1"):
+        TrainConfig(collect_timeout_s=-1)

@@ -36,6 +36,8 @@ class TrainConfig:
         val_every: validate every this many batches (0 = never); val_episodes, val_robots,
             val_seed: validation episodes on their own seed family (never seed 100).
         ckpt_every: Lightning checkpoint every this many batches (resume points).
+        collect_timeout_s: watchdog [s]: a collector that gives no batch (or does not take new
+            weights) within this time is replaced by a new one, at most 3 times (0 = off).
         out_dir: checkpoints, exported policies and artifacts; tracking_uri, experiment, run_name:
             MLflow (default ``sqlite:///mlflow.db`` in the working directory).
         init_from: start from the weights of a policy file (fine-tuning, e.g. after a formulation
@@ -92,6 +94,7 @@ class TrainConfig:
     val_robots: int = 15
     val_seed: int = 1000
     ckpt_every: int = 20
+    collect_timeout_s: float = 300.0
     out_dir: str = "outputs/train"
     tracking_uri: str | None = None
     experiment: str = "srl-mpc-train"
@@ -125,6 +128,9 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
         if self.val_seed == 100:
             raise ValueError("TrainConfig: val_seed=100 is the test seed; pick another family")
+        if not self.collect_timeout_s >= 0:
+            raise ValueError(f"TrainConfig: collect_timeout_s={self.collect_timeout_s} must be "
+                             ">= 0 (0 = no watchdog)")
         if self.val_every < 0:
             raise ValueError(f"TrainConfig: val_every={self.val_every} must be >= 0")
         if not -5.0 <= self.init_log_scale <= 0.0:

@@ -10,8 +10,12 @@ manual optimisation (Adam, gradient clip by norm).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
 import math
+import signal
+import threading
 import time
 from collections import deque
 
@@ -75,21 +79,111 @@ def flatten_active(batch: TensorDictBase) -> TensorDictBase:
     return TensorDict({K.AGENTS: flat}, batch_size=flat.batch_size)
 
 
+log = logging.getLogger(__name__)
+
+
+class CollectorStalled(RuntimeError):
+    """A collector gave no batch, or did not take new weights, within its watchdog time."""
+
+
+@contextlib.contextmanager
+def watchdog(seconds: float, what: str):
+    """Raise ``CollectorStalled`` in the block once it has run ``seconds`` (a SIGALRM timer;
+    a blocking pipe read is interrupted too). A no-op for ``seconds`` <= 0, off the main thread
+    or where there is no SIGALRM."""
+    if seconds <= 0 or threading.current_thread() is not threading.main_thread() \
+            or not hasattr(signal, "SIGALRM"):
+        yield
+        return
+
+    def _fire(signum, frame):
+        raise CollectorStalled(f"{what} took longer than {seconds:g} s")
+
+    previous = signal.signal(signal.SIGALRM, _fire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 class CollectorDataset(IterableDataset):
     """Yields one collected batch (a TensorDict, batch [E, T]) per item from a TorchRL collector
-    built lazily in the training process."""
+    built lazily in the training process.
 
-    def __init__(self, make_collector):
+    A watchdog guards the collector: when a batch takes longer than ``stall_s`` seconds (or
+    ``update_weights`` does), the collector's worker processes are killed and a new collector
+    (``make_collector(rebuild)``, the policy's current weights) takes over, at most
+    ``max_rebuilds`` times; then ``CollectorStalled`` ends the run. Once in ~15,000 multisync
+    batches we saw training stop for good, the main process blocked on a pipe read; this keeps
+    such a stall from hanging a run. ``stall_s`` = 0 turns the watchdog off.
+    """
+
+    def __init__(self, make_collector, stall_s: float = 0.0, max_rebuilds: int = 3):
         super().__init__()
         self.make_collector = make_collector
+        self.stall_s, self.max_rebuilds = float(stall_s), int(max_rebuilds)
         self.collector = None
+        self.rebuilds = 0
+        self._stalled: str | None = None
 
     def __iter__(self):
-        self.collector = self.make_collector()
+        self.collector = self.make_collector(self.rebuilds)
+        it = iter(self.collector)
         try:
-            yield from self.collector
+            while True:
+                if self._stalled is None:
+                    try:
+                        with watchdog(self.stall_s, "collecting a batch"):
+                            batch = next(it)
+                    except StopIteration:
+                        return
+                    except CollectorStalled as err:
+                        self._stalled = str(err)
+                if self._stalled is not None:
+                    it = self._rebuild()
+                    continue
+                yield batch
         finally:
-            self.collector.shutdown()
+            self._shutdown(self.collector)
+
+    def update_weights(self) -> None:
+        """Send the policy's new weights to the collector's workers (under the watchdog)."""
+        try:
+            with watchdog(self.stall_s, "sending the new weights to the collector"):
+                self.collector.update_policy_weights_()
+        except CollectorStalled as err:
+            self._stalled = str(err)  # the next batch comes from a new collector
+
+    def _rebuild(self):
+        if self.rebuilds >= self.max_rebuilds:
+            raise CollectorStalled(f"{self._stalled}, after {self.rebuilds} collector restarts; "
+                                   "giving up (resume from the last checkpoint with --resume)")
+        self.rebuilds += 1
+        log.warning("%s: killing its workers and starting a new collector (%d of at most %d)",
+                    self._stalled, self.rebuilds, self.max_rebuilds)
+        self._shutdown(self.collector, kill=True)
+        self._stalled = None
+        self.collector = self.make_collector(self.rebuilds)
+        return iter(self.collector)
+
+    def _shutdown(self, collector, kill: bool = False) -> None:
+        procs = list(getattr(collector, "procs", []) or [])
+        if kill:
+            for proc in procs:
+                with contextlib.suppress(Exception):
+                    proc.kill()
+            for proc in procs:
+                with contextlib.suppress(Exception):
+                    proc.join(5)
+        try:
+            with watchdog(self.stall_s, "shutting the collector down"):
+                collector.shutdown()
+        except Exception as err:  # a collector whose workers were killed may not shut down cleanly
+            if not kill:
+                raise
+            log.warning("collector shutdown after a stall: %s", err)
 
 
 class PPOModule(pl.LightningModule):
@@ -148,11 +242,13 @@ class PPOModule(pl.LightningModule):
         self.val_callback = None  # set by the job: fn(module) -> dict of validation metrics
 
     # ------------------------------------------------------------------ data
-    def make_collector(self):
+    def make_collector(self, rebuild: int = 0):
+        """The training collector; ``rebuild`` > 0 gives a replacement for a stalled one (its
+        own env seeds)."""
         from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg = self.cfg
-        seed = cfg.seed + 7919 * self.restarts
+        seed = cfg.seed + 7919 * self.restarts + 1_000_003 * rebuild
         kw = {"frames_per_batch": cfg.steps_per_batch * cfg.num_envs, "total_frames": -1}
         if cfg.collector == "sync":
             env = make_train_env(cfg, self.formulation, seed)
@@ -166,7 +262,7 @@ class PPOModule(pl.LightningModule):
     def train_dataloader(self):
         from torch.utils.data import DataLoader
 
-        self._dataset = CollectorDataset(self.make_collector)
+        self._dataset = CollectorDataset(self.make_collector, stall_s=self.cfg.collect_timeout_s)
         return DataLoader(self._dataset, batch_size=None, collate_fn=lambda x: x)
 
     def transfer_batch_to_device(self, batch, device, dataloader_idx):
@@ -247,7 +343,7 @@ class PPOModule(pl.LightningModule):
         losses = self.ppo_update(batch)
         t_ppo = time.perf_counter() - t0
         if cfg.collector == "multisync":
-            self._dataset.collector.update_policy_weights_()
+            self._dataset.update_weights()
         now = time.perf_counter()
         dt = now - self._t_last
         self._t_last = now
@@ -268,6 +364,7 @@ class PPOModule(pl.LightningModule):
             if active else 0.0,
             "time/collect_s": t_collected - (now - dt) if dt else 0.0, "time/ppo_s": t_ppo,
             "time/wall_s": self.wall_s,
+            "train/collector_restarts": float(self._dataset.rebuilds),
         })
         if stats["returns"]:
             metrics["train/episode_return"] = sum(stats["returns"]) / len(stats["returns"])
