@@ -142,10 +142,10 @@ def test_watchdog_replaces_a_stalled_collector_and_gives_up_after_max_rebuilds()
         return made[-1]
 
     ds = CollectorDataset(make, stall_s=0.3, max_rebuilds=2)
-    got, t0 = [], time.time()
+    got, t0, it = [], time.time(), iter(ds)
     with pytest.raises(CollectorStalled, match="collecting a batch took longer than 0.3 s, after 2"):
-        for item in ds:
-            got.append(item)
+        while True:
+            got.append(next(it))
     assert time.time() - t0 < 20
     # Two batches from each collector; each stall gives a fresh one (its own rebuild index).
     assert got == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
