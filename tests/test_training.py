@@ -122,7 +122,10 @@ class _HangingCollector:
 
     def update_policy_weights_(self):
         if self.hang_weights:
-            os.read(self._r, 1)
+            try:  # as TorchRL's _wait_for_ack: blocks, and catches and logs any exception
+                os.read(self._r, 1)
+            except Exception:
+                pass
 
     def shutdown(self):
         self.shut = True

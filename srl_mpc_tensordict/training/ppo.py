@@ -86,23 +86,30 @@ class CollectorStalled(RuntimeError):
     """A collector gave no batch, or did not take new weights, within its watchdog time."""
 
 
+class _Dog:
+    fired = False
+
+
 @contextlib.contextmanager
 def watchdog(seconds: float, what: str):
     """Raise ``CollectorStalled`` in the block once it has run ``seconds`` (a SIGALRM timer;
-    a blocking pipe read is interrupted too). A no-op for ``seconds`` <= 0, off the main thread
-    or where there is no SIGALRM."""
+    a blocking pipe read is interrupted too). Yields an object whose ``fired`` tells whether
+    the timer went off, also when code in the block caught the exception. A no-op for
+    ``seconds`` <= 0, off the main thread or where there is no SIGALRM."""
+    dog = _Dog()
     if seconds <= 0 or threading.current_thread() is not threading.main_thread() \
             or not hasattr(signal, "SIGALRM"):
-        yield
+        yield dog
         return
 
     def _fire(signum, frame):
+        dog.fired = True
         raise CollectorStalled(f"{what} took longer than {seconds:g} s")
 
     previous = signal.signal(signal.SIGALRM, _fire)
     signal.setitimer(signal.ITIMER_REAL, seconds)
     try:
-        yield
+        yield dog
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
@@ -113,17 +120,20 @@ class CollectorDataset(IterableDataset):
     built lazily in the training process.
 
     A watchdog guards the collector: when a batch takes longer than ``stall_s`` seconds (or
-    ``update_weights`` does), the collector's worker processes are killed and a new collector
-    (``make_collector(rebuild)``, the policy's current weights) takes over, at most
-    ``max_rebuilds`` times; then ``CollectorStalled`` ends the run. Once in ~15,000 multisync
-    batches we saw training stop for good, the main process blocked on a pipe read; this keeps
-    such a stall from hanging a run. ``stall_s`` = 0 turns the watchdog off.
+    ``update_weights`` takes longer than min(``stall_s``, 30 s)), the collector's worker
+    processes are killed and a new collector (``make_collector(rebuild)``, the policy's current
+    weights) takes over, at most ``max_rebuilds`` times; then ``CollectorStalled`` ends the run.
+    Two fresh-clone runs of the default job (of ~20 runs) stopped for good after 188 and 226
+    multisync batches: the main process waited forever in TorchRL's weight sync for a worker's
+    acknowledgement (``SharedMemWeightSyncScheme._wait_for_ack``, no timeout; gdb ``py-bt``).
+    ``stall_s`` = 0 turns the watchdog off.
     """
 
     def __init__(self, make_collector, stall_s: float = 0.0, max_rebuilds: int = 3):
         super().__init__()
         self.make_collector = make_collector
         self.stall_s, self.max_rebuilds = float(stall_s), int(max_rebuilds)
+        self.weights_s = 30.0
         self.collector = None
         self.rebuilds = 0
         self._stalled: str | None = None
@@ -149,12 +159,19 @@ class CollectorDataset(IterableDataset):
             self._shutdown(self.collector)
 
     def update_weights(self) -> None:
-        """Send the policy's new weights to the collector's workers (under the watchdog)."""
+        """Send the policy's new weights to the collector's workers, under the watchdog (at
+        most ``weights_s`` seconds: a healthy update takes milliseconds). TorchRL 0.14 waits
+        for each worker's acknowledgement with no timeout, and catches (and logs) the
+        watchdog's exception there, so a fired timer alone marks the collector as stalled."""
+        what = "sending the new weights to the collector"
+        seconds = min(self.stall_s, self.weights_s)
         try:
-            with watchdog(self.stall_s, "sending the new weights to the collector"):
+            with watchdog(seconds, what) as dog:
                 self.collector.update_policy_weights_()
-        except CollectorStalled as err:
-            self._stalled = str(err)  # the next batch comes from a new collector
+        except CollectorStalled:
+            pass
+        if dog.fired:
+            self._stalled = f"{what} took longer than {seconds:g} s"  # next batch: new collector
 
     def _rebuild(self):
         if self.rebuilds >= self.max_rebuilds:
