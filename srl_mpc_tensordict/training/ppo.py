@@ -143,16 +143,15 @@ class CollectorDataset(IterableDataset):
         it = iter(self.collector)
         try:
             while True:
-                if self._stalled is None:
-                    try:
-                        with watchdog(self.stall_s, "collecting a batch"):
-                            batch = next(it)
-                    except StopIteration:
-                        return
-                    except CollectorStalled as err:
-                        self._stalled = str(err)
-                if self._stalled is not None:
+                if self._stalled is not None:  # from this loop or from update_weights
                     it = self._rebuild()
+                try:
+                    with watchdog(self.stall_s, "collecting a batch"):
+                        batch = next(it)
+                except StopIteration:
+                    return
+                except CollectorStalled as err:
+                    self._stalled = str(err)
                     continue
                 yield batch
         finally:
@@ -194,9 +193,8 @@ class CollectorDataset(IterableDataset):
             for proc in procs:
                 with contextlib.suppress(Exception):
                     proc.join(5)
-        try:
-            with watchdog(self.stall_s, "shutting the collector down"):
-                collector.shutdown()
+        try:  # (TorchRL's shutdown has its own timeouts for workers that do not answer)
+            collector.shutdown()
         except Exception as err:  # a collector whose workers were killed may not shut down cleanly
             if not kill:
                 raise
