@@ -24,6 +24,8 @@ from pathlib import Path
 
 import torch
 
+from srl_mpc_tensordict.seeds import resolve_seed
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -32,7 +34,9 @@ def parse_args(argv=None):
     p.add_argument("--scenario", default="random_polygon", help="scenario name or YAML world file")
     p.add_argument("--robots", nargs="+", type=int, default=[15], help="robot counts N")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--seed", type=resolve_seed, default=100,
+                   help="scenario seed, or a family name: paper (100), test (9000), validation "
+                        "(1000), validation2 (2000) (srl_mpc_tensordict.seeds)")
     p.add_argument("--num-envs", type=int, default=16, help="worlds simulated in parallel")
     p.add_argument("--formulation", default="default", choices=["default", "literal"],
                    help="MPC formulation preset for the MPC controllers")

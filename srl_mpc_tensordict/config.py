@@ -41,6 +41,11 @@ class RobotLimits:
                 raise ValueError(f"RobotLimits: {name}={getattr(self, name)} must be > 0")
 
 
+# The sensing range of every robot (SPEC §9): chosen on the validation families
+# (docs/reproduction.md, "Decentralised information").
+SENSING_RANGE_M = 3.0
+
+
 @dataclass(frozen=True)
 class Formulation:
     """HOCBF-MPC formulation: the paper's numbers plus every choice it leaves open.
@@ -104,6 +109,17 @@ class Formulation:
             obstacles; otherwise it brakes (``modules/guard.py``; the HOCBF terms are soft, and in
             crowds they give way; False = literal).
         guard_margin_m: clearance the guard keeps at every predicted step [m].
+        guard_neighbor_model: what the guard assumes a sensed neighbour may do before it brakes,
+            from its last applied velocity: ``"keep"`` (hold it), ``"speed"`` (hold it or speed
+            up by dv_max) or ``"increments"`` (any corner of its increment box); braking now is
+            always included.
+
+    Information (SPEC §9):
+        sensing_range_m: a robot senses another robot when that robot's bounding disc comes
+            within this distance of its reference point [m] (``geometry/sensing.py``); the GSF
+            neighbours, the guard and the detour read only sensed robots (the detour: the
+            stopped robots a robot has sensed so far). Obstacle parts are a known map. None =
+            every robot of the world (not a decentralised setting).
     """
 
     horizon: int = 5
@@ -136,11 +152,14 @@ class Formulation:
     static_d_safe_range_m: float | None = 1.0
     guard: bool = True
     guard_margin_m: float = 0.005
+    guard_neighbor_model: str = "speed"
+    sensing_range_m: float | None = SENSING_RANGE_M
 
     def __post_init__(self):
         _choice("reference", self.reference, ("path", "goal"))
         _choice("nominal", self.nominal, ("last_control", "previous_plan"))
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
+        _choice("guard_neighbor_model", self.guard_neighbor_model, ("keep", "speed", "increments"))
         if self.horizon < 3:
             raise ValueError(f"Formulation: horizon={self.horizon} must be >= 3 (HOCBF needs k+2)")
         if not 1 <= self.hocbf_horizon <= self.horizon - 2:
@@ -165,6 +184,9 @@ class Formulation:
             if value is not None and not value >= 0:
                 allowed = "None (off) or >= 0" if name in optional else ">= 0"
                 raise ValueError(f"Formulation: {name}={value} must be {allowed}")
+        if self.sensing_range_m is not None and not self.sensing_range_m > 0:
+            raise ValueError(f"Formulation: sensing_range_m={self.sensing_range_m} must be None "
+                             "(every robot) or > 0")
         if not self.detour_lookahead_m > 0:
             raise ValueError(f"Formulation: detour_lookahead_m={self.detour_lookahead_m} must be > 0")
 
@@ -203,6 +225,8 @@ class Formulation:
             "static_d_safe_range_m": 1.0,
             "guard": False,
             "guard_margin_m": 0.005,
+            "guard_neighbor_model": "speed",
+            "sensing_range_m": SENSING_RANGE_M,
         }
         base.update(overrides)
         return cls(**base)

@@ -111,13 +111,16 @@ def test_env_reference_unchanged_for_a_robot_whose_line_is_free():
                for y in (8.0, 2.0)]
     refs = []
     for detour in (False, True):
-        env = make_env("custom", robots=robots, formulation=Formulation(detour=detour))
+        # (every robot sensed: the parked robots are 4.2 m away, beyond the default range)
+        env = make_env("custom", robots=robots,
+                       formulation=Formulation(detour=detour, sensing_range_m=None))
         td = env.reset()
         td.set(("agents", "action"), torch.tensor([[[0.2, 0.0]] * 3]))  # the same for both
         td = env.step(td)
         assert td["next", "agents", "arrived"][0, 1:].all()
         refs.append(td["next", "agents", "reference", "states"][0, 0])
-    assert np.isfinite(env.base_env._detour._clear[0]).any()  # the parked robots are on the map
+    maps = env.base_env._detour._clears[0].values()
+    assert any(np.isfinite(c).any() for c in maps)  # the parked robots are on the map
     torch.testing.assert_close(refs[0], refs[1], rtol=0, atol=0)
 
 
@@ -260,13 +263,13 @@ def test_bounded_search_gives_the_full_searchs_path():
     for trial in range(12):
         polys = _boxes(rng.uniform(1.0, 9.0, size=(6, 2)), half=rng.uniform(0.2, 0.5))
         planner.reset()
-        planner._key[0] = ("trial", trial)
-        planner._clear[0] = planner._clearance(0, polys, None)
+        key = b"trial"
+        planner._clears[0][key] = planner._clearance(0, np.zeros(0, bool), None, polys)
         start, goal = rng.uniform(0.0, 10.0, size=(2, 2))
         thr = 0.45
-        pred = planner._field(0, 0, goal, thr, start)
+        pred = planner._field(0, 0, key, goal, thr, start)
         gi, gj = planner._cells(goal)
-        _, full = dijkstra(planner._graph(0, thr), indices=gi * planner.size + gj,
+        _, full = dijkstra(planner._graph(0, key, thr), indices=gi * planner.size + gj,
                            return_predecessors=True)
         si, sj = planner._cells(start)
 
@@ -284,26 +287,25 @@ def test_bounded_search_gives_the_full_searchs_path():
 def test_a_path_is_planned_again_only_when_the_clearance_moves_beyond_replan_m():
     planner = ParkedDetour(1, 1, margin_m=MARGIN, replan_m=0.1)
     polys = _wall_world()
-    planner._key[0] = "wall"
-    planner._clear[0] = planner._clearance(0, polys, None)
+    key = b"wall"
+    planner._clears[0][key] = planner._clearance(0, np.zeros(0, bool), None, polys)
     start, goal = np.array([2.0, 5.0]), np.array([8.0, 5.0])
-    first = planner._field(0, 0, goal, 0.40, start)
-    assert planner._field(0, 0, goal, 0.45, start) is first  # within 0.1 m: kept
-    assert planner._field(0, 0, goal, 0.30, start) is first
-    moved = planner._field(0, 0, goal, 0.55, start)  # 0.15 m: planned again
+    first = planner._field(0, 0, key, goal, 0.40, start)
+    assert planner._field(0, 0, key, goal, 0.45, start) is first  # within 0.1 m: kept
+    assert planner._field(0, 0, key, goal, 0.30, start) is first
+    moved = planner._field(0, 0, key, goal, 0.55, start)  # 0.15 m: planned again
     assert moved is not first
     # The re-planned field is the one a fresh planner finds for that clearance.
     fresh = ParkedDetour(1, 1, margin_m=MARGIN)
-    fresh._key[0] = "wall"
-    fresh._clear[0] = planner._clear[0]
-    np.testing.assert_array_equal(moved, fresh._field(0, 0, goal, 0.55, start))
+    fresh._clears[0][key] = planner._clears[0][key]
+    np.testing.assert_array_equal(moved, fresh._field(0, 0, key, goal, 0.55, start))
     # The search stops at the cost of a path from the robot: a robot that then leaves the
     # searched region gets a new search.
     near, far = np.array([7.6, 5.0]), np.array([1.0, 1.0])
     node = lambda p: int(planner._cells(p) @ [planner.size, 1])
-    short = planner._field(0, 1 - 1, np.array([8.0, 5.0]), 0.2, near)
+    short = planner._field(0, 1 - 1, key, np.array([8.0, 5.0]), 0.2, near)
     assert short[node(near)] >= 0 and short[node(far)] < 0
-    again = planner._field(0, 0, np.array([8.0, 5.0]), 0.2, far)
+    again = planner._field(0, 0, key, np.array([8.0, 5.0]), 0.2, far)
     assert again is not short and again[node(far)] >= 0
 
 
@@ -332,7 +334,7 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     assert tag[0] != first[0][0] and limit < line  # planned again, stopped sooner
     thr = tag[2]
     g_node = int(planner._cells(goal[0, 0]) @ [planner.size, 1])
-    _, full = dijkstra(planner._graph(0, thr), indices=g_node, return_predecessors=True)
+    _, full = dijkstra(planner._graph(0, tag[0], thr), indices=g_node, return_predecessors=True)
 
     def chain(p, start):
         node = int(planner._cells(start) @ [planner.size, 1])
@@ -345,7 +347,7 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     assert chain(pred, pos[0, 0]) == chain(full, pos[0, 0])
     far = np.array([0.5, 9.5])  # beyond the shorter search, within the line's
     assert pred[int(planner._cells(far) @ [planner.size, 1])] < 0
-    extended = planner._field(0, 0, goal[0, 0], thr, far)
+    extended = planner._field(0, 0, tag[0], goal[0, 0], thr, far)
     assert planner._fields[(0, 0)][3] == line
     assert chain(extended, far) == chain(full, far)
     np.testing.assert_array_equal(extended[pred >= 0], pred[pred >= 0])

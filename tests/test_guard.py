@@ -287,3 +287,65 @@ def test_evaluate_refuses_a_guard_that_predicts_other_limits():
     ctrl = make_controller("manual_mpc", limits=RobotLimits(v_max_mps=1.0))
     with pytest.raises(ValueError, match="limits="):
         evaluate(ctrl, n_robots=3, episodes=1)
+
+
+def test_guard_ignores_the_other_robots_commands():
+    """Decentralised (SPEC §9): robot i's guarded command depends on its own command and what it
+    senses of the others (pose, footprint, last applied velocity), never on their commands."""
+    foot, state, goal = _crowd(4)
+    b, n = state.shape[:2]
+    rng = torch.Generator().manual_seed(0)
+    vel = torch.stack([torch.rand(b, n, generator=rng) * 1.2, torch.zeros(b, n)], -1).double()
+    # close in first, so that the guard has decisions to make
+    state = state.clone()
+    state[..., :2] *= 0.3
+    guard = BrakeGuard(LIM, margin_m=0.02)
+    cmd = torch.stack([torch.full((b, n), 1.5), torch.zeros(b, n)], -1).double()
+    ref = guard(_td(state, vel, foot, goal, cmd.clone()))
+    flags = ref.get(GUARD)[0, :, 0]
+    assert flags.any() and not flags.all()
+    for trial in range(3):
+        other = torch.rand(b, n, 2, generator=rng).double() * torch.tensor([2.0, 3.0]) - torch.tensor(
+            [0.5, 1.5])
+        for i in range(n):
+            mixed = other.clone()
+            mixed[:, i] = cmd[:, i]
+            out = guard(_td(state, vel, foot, goal, mixed))
+            assert torch.equal(out.get(K.ACTION)[:, i], ref.get(K.ACTION)[:, i])
+            assert torch.equal(out.get(GUARD)[:, i], ref.get(GUARD)[:, i])
+
+
+def test_guard_reads_only_sensed_neighbours():
+    """A parked robot outside the sensing range is not seen: robot 0 keeps its command."""
+    state, vel, foot, goal, stopped = _approach()
+    state = state.clone()
+    state[0, 1, 0] = 0.62  # 0.22 m gap: going on and braking (0.3 m) would hit it
+    cmd = torch.tensor([[[1.2, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    seen = BrakeGuard(LIM, margin_m=0.005, sensing_range_m=1.0)
+    blind = BrakeGuard(LIM, margin_m=0.005, sensing_range_m=0.3)  # 0.62 − 0.28 > 0.3
+    assert seen(_td(state, vel, foot, goal, cmd.clone(), stopped)).get(GUARD)[0, 0, 0]
+    assert not blind(_td(state, vel, foot, goal, cmd.clone(), stopped)).get(GUARD)[0, 0, 0]
+
+
+def test_guard_checks_between_the_control_instants():
+    """A thin robot at 1.5 m/s would pass through a thin parked bar between two instants, with
+    the margin kept at every instant: the continuous check brakes it."""
+    bar = np.array([[-0.02, -0.3], [0.02, -0.3], [0.02, 0.3], [-0.02, 0.3]])
+    foot = torch.as_tensor(pad_polygons([bar, bar]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.215, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.5, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0], [0.215, 0.0]]], dtype=torch.float64)
+    stopped = torch.tensor([[[False], [True]]])
+    cmd = torch.tensor([[[1.5, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    guard = BrakeGuard(LIM, margin_m=0.005)
+    # the oracle: at every instant of "go, then brake" the pair keeps the margin ...
+    s, u = state.clone(), vel[0, 0].clone()
+    instants = []
+    for k in range(guard.n_steps):
+        s = s.clone()
+        s[0, 0] = unicycle_step(s[0, 0], u, LIM.dt_s)
+        instants.append(_min_distance(foot, s))
+        u = u - torch.minimum(u, torch.tensor([LIM.dv_max_mps, LIM.dw_max_radps]).double())
+    assert min(instants) > 0.005
+    # ... yet it passes through the bar between instants 1 and 2
+    assert guard(_td(state, vel, foot, goal, cmd.clone(), stopped)).get(GUARD)[0, 0, 0]

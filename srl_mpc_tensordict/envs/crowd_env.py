@@ -36,8 +36,10 @@ from torchrl.envs import EnvBase
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits
+from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
+from ..geometry.sensing import sensed_robots
 from .detour import ParkedDetour
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
 
@@ -147,6 +149,11 @@ class PolygonCrowdEnv(EnvBase):
         # Last MPC plan per robot (Formulation.nominal == "previous_plan").
         self._plan_u = torch.zeros(b, n, self.formulation.horizon, 2, dtype=f64)
         self._plan_valid = torch.zeros(b, n, dtype=torch.bool)
+        # Sensing (SPEC §9): which robots each robot senses now, (B, N, N), and which it has
+        # ever sensed since its world or it was (re)drawn (the detour's map of parked robots:
+        # a stopped robot does not move, so a robot remembers it once seen).
+        self._sensed = torch.zeros(b, n, n, dtype=torch.bool)
+        self._seen = torch.zeros(b, n, n, dtype=torch.bool)
         self._world_steps = torch.zeros(b, dtype=torch.long)
         self._episode = torch.zeros(b, dtype=torch.long)
         self._obstacles = torch.zeros(b, self.n_obstacles, self.obstacle_vertices, 2, dtype=f64)
@@ -164,6 +171,8 @@ class PolygonCrowdEnv(EnvBase):
             "arrivals": torch.zeros(b, dtype=torch.long),
             "collisions": torch.zeros(b, dtype=torch.long),
             "timeouts": torch.zeros(b, dtype=torch.long),
+            # contacts found only between the control instants (continuous check)
+            "swept_contacts": torch.zeros(b, dtype=torch.long),
         }
         f = self.formulation
         if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
@@ -257,6 +266,7 @@ class PolygonCrowdEnv(EnvBase):
             self._obstacles[bi] = torch.as_tensor(pad_polygons(layout.obstacles, self.obstacle_vertices))
         self._vel[bi] = 0.0
         self._plan_valid[bi] = False
+        self._seen[bi] = False
         self._arrived[bi] = False
         self._collided[bi] = False
         self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
@@ -304,6 +314,8 @@ class PolygonCrowdEnv(EnvBase):
             world_v[i] = to_world(self._foot[bi, i], self._state[bi, i]).numpy()
             self._vel[bi, i] = 0.0
             self._plan_valid[bi, i] = False
+            self._seen[bi, i] = False
+            self._seen[bi, :, i] = False
             self._collided[bi, i] = False
             self._arrived[bi, i] = False
             self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
@@ -404,6 +416,7 @@ class PolygonCrowdEnv(EnvBase):
                 self._plan_u = torch.where(ok[..., None, None], torch.nan_to_num(plan), self._plan_u)
                 self._plan_valid = ok
         v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
+        state_before = self._state
         th = self._state[..., 2]
         dt = lim.dt_s
         d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
@@ -421,6 +434,10 @@ class PolygonCrowdEnv(EnvBase):
 
         world_v = to_world(self._foot, self._state)
         nearest, contact = self._nearest(world_v)
+        if self.world.continuous_collisions:
+            swept = self._swept_contacts(state_before, active) & ~contact
+            st["swept_contacts"] += (swept & active).sum(1)
+            contact = contact | swept
         new_col = contact & active
         d_goal_after = (self._state[..., :2] - self._goal).norm(dim=-1)
         at_goal = d_goal_after < self.world.goal_tolerance_m
@@ -467,6 +484,60 @@ class PolygonCrowdEnv(EnvBase):
             out.set("done", finished | limit)
         out.set(K.REWARD, reward[..., None].float())  # after the training-only timeout penalty
         return out
+
+    def _swept_contacts(self, state_before: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` bool: robots that touched another robot or an obstacle part at some time
+        during the step just taken (SPEC §9; ``geometry/ccd.py``), for pairs with at least one
+        active robot. Every robot of such a pair is marked; the caller keeps the active ones.
+
+        The broad phase keeps the pairs whose swept discs come within the tolerance; conservative
+        advancement then decides each one exactly up to ``world.ccd_tolerance_m``."""
+        b, n = self.batch_size[0], self.n_robots
+        tol = self.world.ccd_tolerance_m
+        s0, s1, foot = state_before, self._state, self._foot
+        radius = foot.norm(dim=-1).amax(-1)  # (B, N)
+        hit = torch.zeros(b, n, dtype=torch.bool)
+        near = swept_discs_near(s0[:, :, None, :2], s1[:, :, None, :2], radius[:, :, None],
+                                s0[:, None, :, :2], s1[:, None, :, :2], radius[:, None, :], tol)
+        near &= torch.ones(n, n, dtype=torch.bool).triu(1)
+        near &= active[:, :, None] | active[:, None, :]
+        idx = near.nonzero()
+        bodies, poses, owners = [], [], []
+        if len(idx):
+            bi, i, j = idx.unbind(-1)
+            bodies.append((foot[bi, i], foot[bi, j]))
+            poses.append((s0[bi, i], s1[bi, i], s0[bi, j], s1[bi, j]))
+            owners.append((bi, i, j))
+        if self.n_obstacles:
+            ov = self._obstacles  # (B, M, W, 2) world frame: a body at the zero pose
+            oc = ov.mean(-2)
+            orad = (ov - oc[..., None, :]).norm(dim=-1).amax(-1)
+            near_o = swept_discs_near(s0[:, :, None, :2], s1[:, :, None, :2], radius[:, :, None],
+                                      oc[:, None], oc[:, None], orad[:, None], tol)
+            near_o &= active[:, :, None]
+            oidx = near_o.nonzero()
+            if len(oidx):
+                bi, i, j = oidx.unbind(-1)
+                zero = torch.zeros(len(bi), 3, dtype=s0.dtype)
+                bodies.append((foot[bi, i], ov[bi, j]))
+                poses.append((s0[bi, i], s1[bi, i], zero, zero))
+                owners.append((bi, i, None))
+        if not bodies:
+            return hit
+        width = max(max(x.shape[-2], y.shape[-2]) for x, y in bodies)
+        pad = lambda x: torch.cat([x, x[:, -1:].expand(-1, width - x.shape[1], -1)], 1)  # noqa: E731
+        body_a = torch.cat([pad(x) for x, _ in bodies])
+        body_b = torch.cat([pad(y) for _, y in bodies])
+        a0, a1, c0, c1 = (torch.cat([p[k] for p in poses]) for k in range(4))
+        touched, _ = swept_contact(body_a, a0, a1, body_b, c0, c1, 0.0, tol, include_end=False)
+        start = 0
+        for bi, i, j in owners:
+            t = touched[start:start + len(bi)]
+            start += len(bi)
+            hit[bi[t], i[t]] = True
+            if j is not None:
+                hit[bi[t], j[t]] = True
+        return hit
 
     # ------------------------------------------------------------------ observations
     def _all_world_vertices(self, world_v: torch.Tensor) -> torch.Tensor:
@@ -595,12 +666,13 @@ class PolygonCrowdEnv(EnvBase):
         bool) only those worlds are planned; the others repeat the previous call's answer."""
         stopped = (self._arrived | self._collided)
         pos = self._state[..., :2]
+        known = None if self.formulation.sensing_range_m is None else self._seen.numpy()
         aim, target, used = self._detour.aim(
             pos.numpy(), self._goal.numpy(),
             (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
             (~stopped).numpy(), stopped.numpy(), world_v.numpy(), self._obstacle_geoms,
             None if line_start is None else line_start.numpy(),
-            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist())
+            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist(), known=known)
         if worlds is not None:
             keep = ~worlds.numpy()
             last_aim, last_target, last_used = self._last_detour
@@ -637,6 +709,20 @@ class PolygonCrowdEnv(EnvBase):
         ahead = ((nbr_pos - pos[:, :, None]) * head[:, :, None]).sum(-1) > 0
         return (is_robot & moving & close & ahead).any(-1).double()
 
+    def _sense(self) -> None:
+        """Update what each robot senses from the current poses (``geometry/sensing.py``)."""
+        radius = self._foot.norm(dim=-1).amax(-1)
+        self._sensed = sensed_robots(self._state[..., :2], radius, self.formulation.sensing_range_m)
+        self._seen |= self._sensed
+
+    def visible(self) -> torch.Tensor | None:
+        """``(B, N, N + M)`` bool: the objects each robot may take as GSF neighbours, the robots
+        it senses and every obstacle part (the known map); None without a sensing range."""
+        if self.formulation.sensing_range_m is None:
+            return None
+        b, n = self.batch_size[0], self.n_robots
+        return torch.cat([self._sensed, torch.ones(b, n, self.n_obstacles, dtype=torch.bool)], -1)
+
     def _observe(self, world_v=None, nearest=None, worlds: torch.Tensor | None = None
                  ) -> TensorDictBase:
         """The observation of every world. ``worlds`` ((B,) bool, training resets only): the
@@ -654,6 +740,7 @@ class PolygonCrowdEnv(EnvBase):
                 nearest = torch.where(worlds[:, None], nearest, self._last_nearest)
         nom_s, nom_u = self.nominal()
         active = ~(self._arrived | self._collided)
+        self._sense()
         robot_world = to_world(self._foot[:, :, None], nom_s)
         if self.observation_noise is not None:
             gsf = self.observation_noise(self, robot_world, nom_s, active)
@@ -666,7 +753,8 @@ class PolygonCrowdEnv(EnvBase):
                               self._obstacles if self.n_obstacles else None,
                               active if worlds is None else active & worlds[:, None],
                               n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                              robot_geoms=robot_geoms, obstacle_geoms=self._obstacle_geoms)
+                              robot_geoms=robot_geoms, obstacle_geoms=self._obstacle_geoms,
+                              visible=self.visible())
             if worlds is not None:
                 last, w = self._last_gsf, worlds
                 gsf = GSF(torch.where(w[:, None, None], gsf.neighbor, last.neighbor),

@@ -114,57 +114,73 @@ class ParkedDetour:
     def reset(self, worlds=None) -> None:
         """Forget the maps of ``worlds`` (all by default), e.g. after a reset or respawn."""
         worlds = range(self.b) if worlds is None else worlds
-        if not hasattr(self, "_key"):
-            self._key = [None] * self.b
-            self._clear = [None] * self.b
+        if not hasattr(self, "_clears"):
+            # per world: {known stopped set (bytes): clearance map}, {object: rasterised cells}
+            self._clears: list[dict] = [{} for _ in range(self.b)]
+            self._occ: list[dict] = [{} for _ in range(self.b)]
             self._fields: dict = {}
-            self._previous: dict = {}
         for bi in worlds:
-            self._key[bi] = None
-            self._clear[bi] = None
+            self._clears[bi] = {}
+            self._occ[bi] = {}
             for k in [k for k in self._fields if k[0] == bi]:
                 del self._fields[k]
-            for k in [k for k in self._previous if k[0] == bi]:
-                del self._previous[k]
 
     # ------------------------------------------------------------------ maps
     def _cells(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) [m] → (..., 2) int grid indices, clamped onto the grid."""
         return np.clip(np.rint((xy - self.lo) / self.cell), 0, self.size - 1).astype(np.int64)
 
-    def _clearance(self, bi: int, stopped_polys, obstacle_polys) -> np.ndarray:
-        geoms = list(stopped_polys) + ([] if obstacle_polys is None else list(obstacle_polys))
-        if not geoms:
+    def _raster(self, g) -> tuple:
+        """The grid cells whose centres lie in polygon ``g``: (i0, i1, j0, j1, mask) on its
+        bounding box."""
+        x0, y0, x1, y1 = g.bounds
+        i0, j0 = self._cells(np.array([x0, y0]) - self.cell)
+        i1, j1 = self._cells(np.array([x1, y1]) + self.cell) + 1
+        return i0, i1, j0, j1, shapely.contains_xy(g, self._gx[i0:i1, j0:j1], self._gy[i0:i1, j0:j1])
+
+    def _clearance(self, bi: int, stopped: np.ndarray, robot_vertices: np.ndarray,
+                   obstacle_polys) -> np.ndarray:
+        """Clearance map of world ``bi`` round the robots ``stopped`` ((N,) bool) and its obstacle
+        parts (each object's cells are rasterised once per world reset; stopped robots and
+        obstacles do not move)."""
+        occ_cache = self._occ[bi]
+        keys = [("robot", int(j)) for j in np.nonzero(stopped)[0]]
+        if obstacle_polys is not None:
+            keys += [("obstacle", m) for m in range(len(obstacle_polys))]
+        if not keys:
             return np.full((self.size, self.size), np.inf)
         occ = np.zeros((self.size, self.size), dtype=bool)
-        for g in geoms:
-            # Rasterise on the polygon's bounding box only.
-            x0, y0, x1, y1 = g.bounds
-            i0, j0 = self._cells(np.array([x0, y0]) - self.cell)
-            i1, j1 = self._cells(np.array([x1, y1]) + self.cell) + 1
-            occ[i0:i1, j0:j1] |= shapely.contains_xy(g, self._gx[i0:i1, j0:j1], self._gy[i0:i1, j0:j1])
+        for key in keys:
+            if key not in occ_cache:
+                g = (polygons_from_vertices(robot_vertices[key[1]][None])[0] if key[0] == "robot"
+                     else obstacle_polys[key[1]])
+                occ_cache[key] = self._raster(g)
+            i0, i1, j0, j1, cells = occ_cache[key]
+            occ[i0:i1, j0:j1] |= cells
         if not occ.any():  # nothing large enough to hold a cell centre: nothing to plan round
             return np.full((self.size, self.size), np.inf)
         # Distance from each free cell centre to the nearest occupied one, less half a cell for
         # the polygon edge lying between centres (0 inside).
         return np.maximum(ndimage.distance_transform_edt(~occ) * self.cell - 0.5 * self.cell, 0.0)
 
-    def _graph(self, bi: int, thr: float) -> csr_matrix:
-        """The grid graph of world ``bi`` for clearance ``thr`` (cached while the world's static
-        set is unchanged; robots needing the same clearance share it)."""
-        key = (bi, "graph", round(thr, 6))
+    def _graph(self, bi: int, known: bytes, thr: float) -> csr_matrix:
+        """The grid graph of world ``bi`` round the stopped set ``known`` for clearance ``thr``
+        (cached while that set is in use; robots that know the same set and need the same
+        clearance share it)."""
+        key = (bi, "graph", known, round(thr, 6))
         cached = self._fields.get(key)
-        if cached is not None and cached[0] == self._key[bi]:
+        if cached is not None:
             return cached[1]
-        cost = np.where(self._clear[bi] < thr, self.penalty, 1.0).ravel()
+        cost = np.where(self._clears[bi][known] < thr, self.penalty, 1.0).ravel()
         w = self._len * 0.5 * (cost[self._src] + cost[self._dst])
         m = self.size * self.size
         indices, indptr, order = self._csr
         graph = csr_matrix((np.r_[w, w][order], indices, indptr), shape=(m, m))
-        self._fields[key] = (self._key[bi], graph)
+        self._fields[key] = (known, graph)
         return graph
 
-    def _field(self, bi: int, i: int, goal: np.ndarray, thr: float, start: np.ndarray) -> np.ndarray:
+    def _field(self, bi: int, i: int, known: bytes, goal: np.ndarray, thr: float,
+               start: np.ndarray) -> np.ndarray:
         """(size², ) predecessor of every cell within reach on its shortest path to ``goal``
         (−9999 at the goal and beyond reach), from scipy's Dijkstra rooted at the goal cell.
 
@@ -181,7 +197,8 @@ class ParkedDetour:
         """
         key = (bi, i)
         cached = self._fields.get(key)
-        tag = (self._key[bi], tuple(goal.round(6)), round(thr, 6))
+        tag = (known, tuple(goal.round(6)), round(thr, 6))
+        clear = self._clears[bi][known]
         si, sj = self._cells(start)
         gi, gj = self._cells(goal)
         s_node, g_node = si * self.size + sj, gi * self.size + gj
@@ -190,24 +207,24 @@ class ParkedDetour:
             if cached[1][s_node] >= 0 or s_node == g_node:
                 return cached[1]
             if cached[3] < cached[2]:  # searched to the previous path only: on to the line
-                pred = self._search(bi, cached[0][2], g_node, cached[2])
+                pred = self._search(bi, known, cached[0][2], g_node, cached[2])
                 self._fields[key] = (cached[0], pred, cached[2], cached[2])
                 if pred[s_node] >= 0:
                     return pred
-        line = self._line_cost(self._clear[bi], thr, (si, sj), (gi, gj))
+        line = self._line_cost(clear, thr, (si, sj), (gi, gj))
         limit = line
-        previous = cached if cached is not None else self._previous.pop(key, None)
+        previous = cached
         if previous is not None and previous[0][1] == tag[1]:
-            known = self._path_cost(previous[1], self._clear[bi], thr, s_node, g_node)
-            limit = min(line, known * (1 + _SLACK) + _SLACK)
-        pred = self._search(bi, thr, g_node, limit)
+            cost = self._path_cost(previous[1], clear, thr, s_node, g_node)
+            limit = min(line, cost * (1 + _SLACK) + _SLACK)
+        pred = self._search(bi, known, thr, g_node, limit)
         self._fields[key] = (tag, pred, line, limit)
         return pred
 
-    def _search(self, bi: int, thr: float, g_node: int, limit: float) -> np.ndarray:
-        """scipy's Dijkstra on world ``bi``'s grid graph for clearance ``thr``, rooted at
-        ``g_node`` and stopped at cost ``limit``: the predecessor field."""
-        _, pred = dijkstra(self._graph(bi, thr), indices=g_node, return_predecessors=True,
+    def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float) -> np.ndarray:
+        """scipy's Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr``,
+        rooted at ``g_node`` and stopped at cost ``limit``: the predecessor field."""
+        _, pred = dijkstra(self._graph(bi, known, thr), indices=g_node, return_predecessors=True,
                            limit=limit * (1 + 1e-9) + 1e-9)
         return pred
 
@@ -266,7 +283,7 @@ class ParkedDetour:
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
             stopped: np.ndarray, robot_vertices: np.ndarray, obstacle_polys=None, line_start=None,
-            worlds=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            worlds=None, known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Aim points for the reference.
 
         Args:
@@ -274,12 +291,14 @@ class ParkedDetour:
             needs besides ``margin_m`` [m] (the env passes circumscribed radius + d_safe);
             active: (B, N) bool robots that still drive; stopped: (B, N) bool arrived or collided
             robots (the static set); robot_vertices: (B, N, V, 2) world vertices of the robots
-            [m] (only the stopped ones are read, when that set changes);
-            obstacle_polys: (B, M) shapely obstacle parts or None; line_start: (B, N, 2) where
-            the line the reference follows starts, if not at the robot (the path reference's
-            projection onto its start → goal line): a robot also counts as blocked when that
-            line is; worlds: indices of the worlds to plan (default all; the others get the
-            plain goal).
+            [m] (only the stopped ones are read, once per world reset);
+            obstacle_polys: (B, M) shapely obstacle parts or None (a known map); line_start:
+            (B, N, 2) where the line the reference follows starts, if not at the robot (the path
+            reference's projection onto its start → goal line): a robot also counts as blocked
+            when that line is; worlds: indices of the worlds to plan (default all; the others
+            get the plain goal); known: (B, N, N) bool, the robots each robot knows of (it has
+            sensed them, SPEC §9): robot i plans round the stopped robots it knows only
+            (default: every stopped robot of its world).
 
         Returns:
             aim (B, N, 2) [m] (the goal where no detour is needed), target (B, N, 2) the goal the
@@ -289,47 +308,61 @@ class ParkedDetour:
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
         for bi in range(self.b) if worlds is None else worlds:
-            key = stopped[bi].tobytes()
-            if self._key[bi] != key:
-                # The static set changed: every path is planned again, but the robots' last
-                # paths still bound the new searches (``_field``).
-                previous = {k: v for k, v in self._fields.items() if k[0] == bi and k[1] != "graph"}
-                self.reset([bi])
-                self._previous.update(previous)
-                self._key[bi] = key
-                polys = polygons_from_vertices(robot_vertices[bi][stopped[bi]])
-                obst = None if obstacle_polys is None else obstacle_polys[bi]
-                self._clear[bi] = self._clearance(bi, polys, obst)
-            clear = self._clear[bi]
-            if not np.isfinite(clear).any():
-                continue
-            idx = np.nonzero(active[bi])[0]
-            if not idx.size:
-                continue
-            # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
-            half = 0.5 * self.cell
-            thr = half * np.ceil((radius[bi, idx] + self.margin) / half - 1e-9)
-            goals = goal[bi, idx].copy()
-            if self.goal_shift_m > 0:
-                for e, i in enumerate(idx):
-                    goals[e] = self._shift_goal(clear, goal[bi, i], float(thr[e]))
-                shifted = (goals != goal[bi, idx]).any(-1)
-                target[bi, idx] = goals
-                aim[bi, idx] = goals
-                used[bi, idx] |= shifted
-            if line_start is None:
-                blocked = self._blocked(clear, pos[bi, idx], goals, thr)
-            else:  # both lines in one call (each segment is sampled on its own)
-                both = self._blocked(clear, np.concatenate([pos[bi, idx], line_start[bi, idx]]),
-                                     np.concatenate([goals, goals]), np.concatenate([thr, thr]))
-                blocked = both[:idx.size] | both[idx.size:]
-            es = np.nonzero(blocked)[0]
-            if not es.size:
-                continue
-            fields = [self._field(bi, idx[e], goals[e], float(thr[e]), pos[bi, idx[e]]) for e in es]
-            aim[bi, idx[es]] = self._aim_many(fields, clear, pos[bi, idx[es]], goals[es], thr[es])
-            used[bi, idx[es]] = True
+            idx_all = np.nonzero(active[bi])[0]
+            if known is None:
+                groups = {stopped[bi].tobytes(): (stopped[bi], idx_all)}
+            else:
+                sets = known[bi] & stopped[bi][None, :]  # (N, N) what each robot plans round
+                groups = {}
+                for i in idx_all:
+                    key = sets[i].tobytes()
+                    groups.setdefault(key, (sets[i], []))[1].append(i)
+                groups = {k: (m, np.asarray(v, dtype=np.int64)) for k, (m, v) in groups.items()}
+            clears = self._clears[bi]
+            for key in [k for k in clears if k not in groups]:  # sets no robot plans round now
+                del clears[key]
+            for key in [k for k in self._fields if k[0] == bi and k[1] == "graph"
+                        and k[2] not in groups]:
+                del self._fields[key]
+            for key, (mask, idx) in groups.items():
+                if key not in clears:
+                    obst = None if obstacle_polys is None else obstacle_polys[bi]
+                    clears[key] = self._clearance(bi, mask, robot_vertices[bi], obst)
+                if idx.size:
+                    self._aim_group(bi, key, idx, pos, goal, radius, line_start, aim, target,
+                                    used)
         return aim, target, used
+
+    def _aim_group(self, bi, key, idx, pos, goal, radius, line_start, aim, target, used) -> None:
+        """``aim`` for the robots ``idx`` of world ``bi`` that plan round the same stopped set
+        ``key`` (writes ``aim``, ``target`` and ``used`` in place)."""
+        clear = self._clears[bi][key]
+        if not np.isfinite(clear).any():
+            return
+        # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
+        half = 0.5 * self.cell
+        thr = half * np.ceil((radius[bi, idx] + self.margin) / half - 1e-9)
+        goals = goal[bi, idx].copy()
+        if self.goal_shift_m > 0:
+            for e, i in enumerate(idx):
+                goals[e] = self._shift_goal(clear, goal[bi, i], float(thr[e]))
+            shifted = (goals != goal[bi, idx]).any(-1)
+            target[bi, idx] = goals
+            aim[bi, idx] = goals
+            used[bi, idx] |= shifted
+        if line_start is None:
+            blocked = self._blocked(clear, pos[bi, idx], goals, thr)
+        else:  # both lines in one call (each segment is sampled on its own)
+            both = self._blocked(clear, np.concatenate([pos[bi, idx], line_start[bi, idx]]),
+                                 np.concatenate([goals, goals]), np.concatenate([thr, thr]))
+            blocked = both[:idx.size] | both[idx.size:]
+        es = np.nonzero(blocked)[0]
+        if not es.size:
+            return
+        fields = [self._field(bi, idx[e], key, goals[e], float(thr[e]), pos[bi, idx[e]])
+                  for e in es]
+        aim[bi, idx[es]] = self._aim_many(fields, clear, pos[bi, idx[es]], goals[es], thr[es])
+        used[bi, idx[es]] = True
 
     def _shift_goal(self, clear: np.ndarray, g: np.ndarray, thr: float) -> np.ndarray:
         """A goal closer than ``thr`` to the static set moves, by at most ``goal_shift_m``, to

@@ -99,10 +99,12 @@ class NeighbourPositionNoise:
             obstacles = env._obstacles.repeat_interleave(n, 0)
             obstacle_geoms = np.repeat(env._obstacle_geoms, n, axis=0)
         f = env.formulation
+        visible = env.visible()
         gsf = compute_gsf(world.reshape(b * n, n, t1, v, 2), env._foot.repeat_interleave(n, 0),
                           nominal.reshape(b * n, n, t1, 3), obstacles, rows.reshape(b * n, n),
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                          obstacle_geoms=obstacle_geoms)
+                          obstacle_geoms=obstacle_geoms,
+                          visible=None if visible is None else visible.repeat_interleave(n, 0))
         ar = torch.arange(n)
         pick = lambda x: x.reshape(b, n, n, *x.shape[2:])[:, ar, ar]
         return GSF(pick(gsf.neighbor), pick(gsf.direction), pick(gsf.distance))
@@ -334,7 +336,10 @@ class DelayCompensatedMPC(_DelayedMPCStage):
     of its own last K commands, ``(K, *batch, 2)``, rolls each robot's state forward through them
     with the env's own clamps (:func:`~srl_mpc_tensordict.envs.crowd_env.apply_command_limits`)
     and the unicycle step, and runs the MPC from that predicted state, with the last queued
-    command as its last control. The nominal trajectory,
+    command as its last control. A robot uses only its own queued commands (SPEC §9): a
+    ``BrakeGuard`` behind the MPC checks the command from the robot's own prediction against
+    the other robots' hypotheses from their sensed state now, advanced K steps
+    (``BrakeGuard.guard(..., lead_steps=K)``). The nominal trajectory,
     the GSFs and the reference stay as the env computed them for the current time: the barrier's
     linearisation point p̄ must match the GSFs' (so the plan is compared with the neighbours'
     predictions K steps too early, a first-order approximation). The caller's tensordict gets
@@ -371,14 +376,21 @@ class DelayCompensatedMPC(_DelayedMPCStage):
         for queued in self._queue:  # oldest first, as the env applies them
             u = apply_command_limits(queued, u, active, self.limits)
             s = unicycle_step(s, u, self.limits.dt_s)
+        # Each robot's MPC reads only its own rows of state and velocity: its own prediction.
         tensordict.set(K.STATE, s)
         tensordict.set(K.VELOCITY, u)
-        tensordict = self.mpc(tensordict)
+        guarded = isinstance(self.mpc, _GuardedMPC)
+        tensordict = (self.mpc.module[0] if guarded else self.mpc)(tensordict)
+        tensordict.set(K.STATE, state)
+        tensordict.set(K.VELOCITY, vel)
+        if guarded:
+            # The guard sees the others as sensed now (pose, last applied velocity), never their
+            # queued commands; each robot's own prediction is its ego state K steps ahead.
+            tensordict = self.mpc.module[1].guard(tensordict, ego_state=s, ego_velocity=u,
+                                                  lead_steps=self.steps)
         self.last_prediction = s.detach()
         action = tensordict.get(K.ACTION)
         self._queue = torch.cat([self._queue[1:], action.detach().to(vel.dtype)[None]])
-        tensordict.set(K.STATE, state)
-        tensordict.set(K.VELOCITY, vel)
         return tensordict
 
 

@@ -33,6 +33,12 @@ class WorldConfig:
         min_start_goal_m: minimum start–goal distance [m] (0 = SPEC's unconstrained draw).
         max_tries: placement attempts per robot before the world is redrawn; a world is redrawn
             at most ``max_world_tries`` times before a ValueError.
+        continuous_collisions: check contacts over the whole control step, not only at its end
+            (SPEC §9; ``geometry/ccd.py``): a pair that touches between two control instants has
+            collided. False = the end-of-step check alone (robots can pass through each other).
+        ccd_tolerance_m: the continuous check reports a pair whose distance came within this of
+            contact [m]: it never misses a contact, and a reported one is at most this far from
+            a true one.
     """
 
     size_m: float = 10.0
@@ -47,6 +53,12 @@ class WorldConfig:
     radius_range_m: tuple[float, float] = (0.1, 0.4)
     irregularity_range: tuple[float, float] = (0.1, 1.0)
     vertices_range: tuple[int, int] = (4, 9)
+    continuous_collisions: bool = True
+    ccd_tolerance_m: float = 1e-3
+
+    def __post_init__(self):
+        if not self.ccd_tolerance_m > 0:
+            raise ValueError(f"WorldConfig: ccd_tolerance_m={self.ccd_tolerance_m} must be > 0")
 
 
 @dataclass

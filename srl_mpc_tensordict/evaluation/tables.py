@@ -61,6 +61,27 @@ def _sct(r) -> str:
     return f"{r['success']:.0f} / {r['collision']:.0f} / {r['timeout']:.0f}"
 
 
+def protocol_line() -> str:
+    """The evaluation protocol every table states (SPEC §9): collision check, sensing range,
+    and the commit of the code."""
+    import subprocess
+
+    from ..config import SENSING_RANGE_M
+    from ..envs.scenarios import WorldConfig
+
+    w = WorldConfig()
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    ccd = (f"continuous over each step (tolerance {w.ccd_tolerance_m * 1e3:g} mm)"
+           if w.continuous_collisions else "at the end of each step only")
+    return (f"Protocol: collisions {ccd}; decentralised information, sensing range "
+            f"{SENSING_RANGE_M:g} m (default; controllers built with another state it in their "
+            f"name); code at commit {commit}.")
+
+
 def results_markdown(rows: list[dict], title: str = "Results", command: str | None = None) -> str:
     """Paper layout: one row per controller, one column per N (S / C / T %), paper beside ours,
     followed by the navigation metrics table."""
@@ -71,8 +92,12 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
     if command:
         lines += ["Command:", "", f"    {command}", ""]
     eps = sorted({r["episodes"] for r in rows})
+    from ..seeds import family_of
+
+    seed = rows[0]["seed"]
     lines += [f"Success / collision / timeout % ({', '.join(map(str, eps))} episodes per cell, "
-              f"seed {rows[0]['seed']}, scenario {rows[0]['scenario']}); paper in brackets.", ""]
+              f"seed {seed} ({family_of(int(seed))} family), scenario {rows[0]['scenario']}); "
+              "paper in brackets.", "", protocol_line(), ""]
     lines.append("| controller | " + " | ".join(f"N = {n}" for n in ns) + " |")
     lines.append("| --- |" + " --- |" * len(ns))
     for c in ctrls:

@@ -51,6 +51,7 @@ def _candidate_pairs(
     n_robots: int,
     keep: int,
     rows: torch.Tensor,
+    visible: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pairs (b, i, j) whose exact distance may be among the ``keep`` smallest for robot i.
 
@@ -59,6 +60,7 @@ def _candidate_pairs(
         n_robots: N (rows are robots 0..N-1).
         keep: how many closest objects are wanted per robot.
         rows: ``(B, N)`` bool, robots to compute for.
+        visible: ``(B, N, O)`` bool, objects each robot may pair with (default all).
 
     Returns:
         ``(P, 3)`` int64 indices (b, i, j), j ≠ i.
@@ -67,13 +69,14 @@ def _candidate_pairs(
     cdist = torch.cdist(center[:, :n_robots], center)  # (B, N, O)
     eye = torch.zeros(b, n_robots, o, dtype=torch.bool, device=center.device)
     eye[:, torch.arange(n_robots), torch.arange(n_robots)] = True
-    ub = cdist.masked_fill(eye, float("inf"))
+    hidden = eye if visible is None else eye | ~visible
+    ub = cdist.masked_fill(hidden, float("inf"))
     lb = cdist - radius[:, :n_robots, None] - radius[:, None, :]
     k = min(keep, o - 1)
     if k <= 0:
         return torch.zeros(0, 3, dtype=torch.long)
     kth = ub.topk(k, dim=-1, largest=False).values[..., -1:]
-    cand = (lb <= kth) & ~eye & rows[..., None]
+    cand = (lb <= kth) & ~hidden & rows[..., None]
     return cand.nonzero()
 
 
@@ -126,6 +129,7 @@ def compute_gsf(
     signed_overlap: bool = False,
     robot_geoms: np.ndarray | None = None,
     obstacle_geoms: np.ndarray | None = None,
+    visible: torch.Tensor | None = None,
 ) -> GSF:
     """GSFs of SPEC §3 for every robot in ``rows`` along its nominal trajectory.
 
@@ -145,6 +149,8 @@ def compute_gsf(
         signed_overlap: report Φ(μ̄) < 0 instead of 0 for overlapping pairs.
         robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (built if None).
         obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world``.
+        visible: optional ``(B, N, N + M)`` bool, the objects each robot senses (the others are
+            never its neighbours; ``geometry/sensing.py``). Default: all.
 
     Returns:
         :class:`GSF` with T = nominal horizon.
@@ -182,7 +188,7 @@ def compute_gsf(
         if m:
             center = torch.cat([center, obs_center], 1)
             radius = torch.cat([radius, obs_radius], 1)
-        pairs = _candidate_pairs(center, radius, n, k_keep, rows)
+        pairs = _candidate_pairs(center, radius, n, k_keep, rows, visible)
         if not len(pairs):
             continue
         d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, n + m), dtype=dtype)

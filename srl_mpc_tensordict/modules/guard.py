@@ -1,34 +1,39 @@
-"""``BrakeGuard``: a discrete-time collision guard behind the MPC (``Formulation.guard``; ours).
+"""``BrakeGuard``: a collision guard behind the MPC (``Formulation.guard``; ours).
 
 The HOCBF terms of the MPC are soft (slack penalised by ρ_obs), and in crowds of three or more
 robots they give way: at N = 25 most failures of the shipped controller were collisions. The guard
-is an emergency-braking rule with a guarantee instead of a penalty. Each robot shares one intent,
-its next command; the guard then lets a robot apply its command only if, for every step until it
-could stand still again, the robot stays at least ``margin_m`` away from every other object
-whatever that object does:
+is an emergency-braking rule instead of a penalty. It is decentralised (SPEC §9): robot i judges
+its own command against what each neighbour within ``sensing_range_m`` may do from what i can
+sense of it, its current pose, footprint and last applied velocity, never its command for this
+step. Robot i keeps its command only if, for every step until it could stand still again, it
+stays at least ``margin_m`` away from every sensed robot and every obstacle part at the control
+instants, and never touches one in between (the continuous check of ``geometry/ccd.py``):
 
 - **A_i** "go, then brake": robot i applies its command once (after the env's bounds and
   increment limits) and then brakes at the increment limits (v, ω → 0 by dv_max, dω_max per step);
-- **B_i** "brake now": robot i brakes from its last applied control.
+- **B_i** "brake now": robot i brakes from its last applied control (what it does otherwise);
+- neighbour j "keeps going": it holds its last applied velocity for one step and then brakes;
+- neighbour j "brakes now".
 
-Robot i keeps its command iff A_i clears A_j and B_j of every other robot j, and every obstacle
-part, at every step k = 1..L (L = steps to stand still from the fastest control, ``margin_m``
-apart; stopped robots and obstacles are a fixed footprint). Otherwise it brakes (B_i). A robot that
-reaches its goal region on the way stands there from then on (the env parks it).
+Robot i keeps its command iff A_i clears both neighbour hypotheses and every obstacle part at
+every step k = 1..L (L = steps to stand still from the fastest control; stopped robots and
+obstacles are a fixed footprint). Otherwise it brakes (B_i). Robot i stops at its own goal
+region on the way (the env parks it); a neighbour's goal is not sensed, so it is never assumed to
+park.
 
-Why this is safe: both robots of a pair either keep their command (A vs A: checked) or one brakes
-(A vs B: checked) or both brake (B_i at t + 1 is the tail of what i did at t, so B vs B at t + 1
-is a tail of a pair checked at t). By induction no two robots come closer than ``margin_m`` at the
-control instants, as long as the first state had the brake-now trajectories apart; where it had not
-(a spawn too close, a perturbed command), the guard still brakes every robot that would close in.
-The guarantee holds for the env's model (unicycle, Δt steps, collisions checked at the steps,
-the same limits and arrival radius: ``evaluate`` checks that). It does not cover a command the env
-changes after the guard (uncompensated action delay; with ``compensate=True`` the guard runs
-inside ``DelayCompensatedMPC``), training respawns, or a robot that ends a step within float
-rounding of the arrival radius (the guard's "it parks here" and the env's can then disagree).
+What this guarantees: with the shared-command guard this replaces (every robot read the others'
+commands of the same step), A_i vs A_j was checked and an induction gave no contact at all. A
+robot cannot know A_j, so the guarantee now holds against neighbours that do one of the two
+hypotheses; a neighbour that changes its velocity within its increment bounds is not covered
+(measured: the two guards differed in 2 of 9,763 decisions at N = 25). With an action delay of K
+steps the robot knows its own queued commands (``DelayCompensatedMPC`` passes them as the lead):
+A_i and B_i then start after them, and the neighbours' hypotheses are advanced K steps. The guard
+predicts with the env's model (unicycle, Δt steps, the same limits and arrival radius:
+``evaluate`` checks that).
 
-Geometry: bounding discs in torch select the (pair, step) entries that can be within the margin;
-shapely measures those exactly (``shapely.distance`` of the footprints at both poses).
+Geometry: swept bounding discs in torch select the (pair, step) entries that can come within the
+margin; shapely measures those exactly (``shapely.distance`` at the control instants, conservative
+advancement in between, tolerance ``tol_m``).
 """
 
 from __future__ import annotations
@@ -43,9 +48,12 @@ from tensordict.nn import TensorDictModuleBase
 
 from .. import keys as K
 from ..config import RobotLimits
+from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.polygon import to_world
+from ..geometry.sensing import sensed_robots
 
 GUARD = K.GUARD  # (1,) bool: the guard replaced the command by braking
+NEIGHBOR_MODELS = ("keep", "speed", "increments")
 
 
 def _brake_step(u: torch.Tensor, limits: RobotLimits) -> torch.Tensor:
@@ -61,13 +69,14 @@ def _unicycle(s: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
 
 class BrakeGuard(TensorDictModuleBase):
     """Replaces a robot's command by braking when going on could bring it within ``margin_m`` of
-    another robot or an obstacle part before it can stand still (see the module docstring).
+    a sensed robot or an obstacle part before it can stand still (see the module docstring).
 
     Reads (group ``"agents"``, batch ``(B, N)``; one world per row, all robots of a world together):
         ``state`` (B, N, 3) [m, m, rad], ``velocity`` (B, N, 2) last applied [m/s, rad/s],
-        ``footprint`` (B, N, V, 2) body-frame vertices [m], ``goal`` (B, N, 2) [m],
-        ``action`` (B, N, 2) the commands to guard, ``arrived`` / ``collided`` (B, N, 1) bool;
-        ``("obstacles","vertices")`` (B, M, W, 2) world vertices, when the world has obstacles.
+        ``footprint`` (B, N, V, 2) body-frame vertices [m], ``goal`` (B, N, 2) [m] (each robot
+        reads only its own), ``action`` (B, N, 2) the commands to guard (each robot's own),
+        ``arrived`` / ``collided`` (B, N, 1) bool; ``("obstacles","vertices")`` (B, M, W, 2)
+        world vertices, when the world has obstacles (the known static map).
 
     Writes:
         ``action`` (B, N, 2): the command, or the first braking step where the guard intervened;
@@ -77,8 +86,15 @@ class BrakeGuard(TensorDictModuleBase):
 
     Args:
         limits: the robots' limits (the env's; the guard predicts with its bounds and Δt).
-        margin_m: the clearance kept at every predicted step [m], >= 0.
+        margin_m: the clearance kept at every predicted control instant [m], >= 0.
         goal_tolerance_m: the env's arrival radius [m] (a robot inside it is parked by the env).
+        sensing_range_m: neighbours farther than this are not seen (``geometry/sensing.py``;
+            None = every robot of the world) [m].
+        tol_m: tolerance of the continuous no-contact check between the instants [m] > 0.
+        neighbor_model: what a neighbour may do before it brakes, from its last applied
+            velocity (v, ω): ``"keep"`` (holds it), ``"speed"`` (holds it or speeds up by
+            dv_max along its heading) or ``"increments"`` (any corner of its increment box,
+            v ± dv_max × ω ± dω_max, and the centre); braking now is always one of them.
     """
 
     @classmethod
@@ -87,10 +103,13 @@ class BrakeGuard(TensorDictModuleBase):
         """``[BrakeGuard]`` where ``formulation.guard`` is set, else ``[]`` (pipeline stages)."""
         if not formulation.guard:
             return []
-        return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m)]
+        return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m,
+                    sensing_range_m=formulation.sensing_range_m,
+                    neighbor_model=formulation.guard_neighbor_model)]
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
-                 goal_tolerance_m: float = 0.3):
+                 goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
+                 tol_m: float = 1e-3, neighbor_model: str = "speed"):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
@@ -98,9 +117,19 @@ class BrakeGuard(TensorDictModuleBase):
             raise ValueError(f"BrakeGuard: margin_m={margin_m} must be >= 0")
         if not goal_tolerance_m >= 0:
             raise ValueError(f"BrakeGuard: goal_tolerance_m={goal_tolerance_m} must be >= 0")
+        if sensing_range_m is not None and not sensing_range_m > 0:
+            raise ValueError(f"BrakeGuard: sensing_range_m={sensing_range_m} must be None or > 0")
+        if not tol_m > 0:
+            raise ValueError(f"BrakeGuard: tol_m={tol_m} must be > 0")
         self.limits = limits or RobotLimits()
         self.margin_m = float(margin_m)
         self.goal_tolerance_m = float(goal_tolerance_m)
+        self.sensing_range_m = None if sensing_range_m is None else float(sensing_range_m)
+        self.tol_m = float(tol_m)
+        if neighbor_model not in NEIGHBOR_MODELS:
+            raise ValueError(f"BrakeGuard: neighbor_model={neighbor_model!r} is not allowed; "
+                             f"allowed: {NEIGHBOR_MODELS}")
+        self.neighbor_model = neighbor_model
         lim = self.limits
         # Steps that can move: the command, then braking until (0, 0); from the fastest control
         # the last moving step is the one before v reaches 0 (8 steps with the default limits).
@@ -108,20 +137,60 @@ class BrakeGuard(TensorDictModuleBase):
                            math.ceil(lim.w_max_radps / lim.dw_max_radps))
 
     # ------------------------------------------------------------------ prediction
-    def _rollout(self, s0, u0, goal, stopped) -> torch.Tensor:
-        """States ``(B, N, L, 3)`` for k = 1..L: apply ``u0`` (applied controls), then brake.
-        A robot frozen from the first state inside its goal region on, or ``stopped``."""
-        lim, dt = self.limits, self.limits.dt_s
-        states, s, u = [], s0, u0
+    def _rollout(self, s0, controls, goal, stopped) -> torch.Tensor:
+        """States ``(B, N, S+1, 3)`` for k = 0..S under ``controls`` ``(S, B, N, 2)`` (applied
+        controls). A robot is frozen once stopped, and from the first state inside its goal
+        region on where ``goal`` is given."""
+        dt = self.limits.dt_s
+        states, s = [s0], s0
         parked = stopped.clone()
-        for _ in range(self.n_steps):
+        for u in controls:
             s = torch.where(parked[..., None], s, _unicycle(s, u, dt))
-            parked = parked | ((s[..., :2] - goal).norm(dim=-1) < self.goal_tolerance_m)
+            if goal is not None:
+                parked = parked | ((s[..., :2] - goal).norm(dim=-1) < self.goal_tolerance_m)
             states.append(s)
-            u = _brake_step(u, lim)
         return torch.stack(states, -2)
 
+    def _braking(self, u0: torch.Tensor, steps: int, hold: int = 0) -> torch.Tensor:
+        """``(hold + steps, *u0.shape)``: ``u0`` held for ``hold`` steps, then ``u0`` and braking
+        from it (the first of the ``steps`` controls is ``u0`` itself)."""
+        out, u = [u0] * hold, u0
+        for _ in range(steps):
+            out.append(u)
+            u = _brake_step(u, self.limits)
+        return torch.stack(out)
+
+    def _neighbor_controls(self, vel: torch.Tensor) -> list[torch.Tensor]:
+        """The controls a neighbour with last applied velocity ``vel`` (B, N, 2) is assumed to
+        hold before it brakes (``neighbor_model``), each within its bounds and increments."""
+        lim = self.limits
+        dv = [0.0] if self.neighbor_model == "keep" else [0.0, lim.dv_max_mps]
+        dw = [0.0]
+        if self.neighbor_model == "increments":
+            dv, dw = [-lim.dv_max_mps, 0.0, lim.dv_max_mps], [-lim.dw_max_radps, 0.0,
+                                                               lim.dw_max_radps]
+        out = []
+        for a in dv:
+            for w in dw:
+                u = torch.stack([(vel[..., 0] + a).clamp(lim.v_min_mps, lim.v_max_mps),
+                                 (vel[..., 1] + w).clamp(-lim.w_max_radps, lim.w_max_radps)], -1)
+                out.append(u)
+        return out
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.guard(tensordict)
+
+    def guard(self, tensordict: TensorDictBase, ego_state: torch.Tensor | None = None,
+              ego_velocity: torch.Tensor | None = None, lead_steps: int = 0) -> TensorDictBase:
+        """Guard the commands in ``tensordict`` (see the class docstring).
+
+        Args:
+            ego_state, ego_velocity: ``(B, N, 3)``, ``(B, N, 2)`` where each robot will be, and
+                its applied control, when its command takes effect (default: now). Each robot's
+                own prediction from its own queued commands (``DelayCompensatedMPC``).
+            lead_steps: K, the steps until then; the neighbours' hypotheses, which start from
+                what is sensed now, are advanced K steps (keep going: K + 1 steps held).
+        """
         from ..envs.crowd_env import apply_command_limits
 
         # The geometry needs no gradient and runs on the CPU (shapely); a kept command keeps its
@@ -141,12 +210,22 @@ class BrakeGuard(TensorDictModuleBase):
         stopped = (tensordict.get(K.ARRIVED).reshape(b, n) | tensordict.get(K.COLLIDED).reshape(b, n)).cpu()
         active = ~stopped
         lim = self.limits
+        s_ego = state if ego_state is None else ego_state.detach().cpu().to(torch.float64)
+        u_ego = vel if ego_velocity is None else torch.nan_to_num(
+            ego_velocity.detach().cpu().to(torch.float64))
 
-        go = apply_command_limits(cmd, vel, active, lim)
-        brake = torch.where(active[..., None], _brake_step(vel, lim), torch.zeros_like(vel))
-        traj_go = self._rollout(state, go, goal, stopped)  # (B, N, L, 3)
-        traj_brake = self._rollout(state, brake, goal, stopped)
-        unsafe = self._unsafe(tensordict, foot, traj_go, traj_brake, active)
+        go = apply_command_limits(cmd, u_ego, active, lim)
+        brake = torch.where(active[..., None], _brake_step(u_ego, lim), torch.zeros_like(u_ego))
+        ego = self._rollout(s_ego, self._braking(go, self.n_steps), goal, stopped)  # (B,N,L+1,3)
+        lead = int(lead_steps)
+        # The neighbours' hypotheses from what is sensed now: hold a control near the last
+        # velocity for lead + 1 steps and then brake, or brake now; all from time K on.
+        plans = [self._braking(u, self.n_steps, hold=lead) for u in self._neighbor_controls(vel)]
+        plans.append(self._braking(_brake_step(vel, lim), lead + self.n_steps))
+        hyps = [self._rollout(state, u, None, stopped)[:, :, lead:lead + self.n_steps + 1]
+                for u in plans]
+        seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
+        unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
         unsafe = unsafe.to(action.device)
@@ -154,7 +233,7 @@ class BrakeGuard(TensorDictModuleBase):
         tensordict.set(K.ACTION, out)
         tensordict.set(GUARD, unsafe[..., None])
         if unsafe.any() and K.PLAN_CONTROLS in tensordict.keys(True):
-            self._write_brake_plan(tensordict, state, vel, unsafe)
+            self._write_brake_plan(tensordict, s_ego, u_ego, unsafe)
         return tensordict
 
     def _write_brake_plan(self, td, state, vel, unsafe):
@@ -171,54 +250,66 @@ class BrakeGuard(TensorDictModuleBase):
             td.set(K.PLAN_STATES, torch.where(m, bs.to(plan_s.dtype), plan_s))
 
     # ------------------------------------------------------------------ geometry
-    def _unsafe(self, td, foot, traj_go, traj_brake, active) -> torch.Tensor:
-        """(B, N) bool: A_i comes within the margin of A_j, B_j or an obstacle at some step."""
-        b, n = traj_go.shape[:2]
+    def _unsafe(self, td, foot, ego, hyps, active, seen) -> torch.Tensor:
+        """(B, N) bool: A_i (``ego`` (B, N, L+1, 3)) comes within the margin of a sensed robot's
+        hypothesis (``hyps``: (B, N, L+1, 3) each) at an instant k = 1..L, touches one between
+        two instants, or does either with an obstacle part."""
+        b, n = ego.shape[:2]
         m = self.margin_m
-        # Bounding disc of each footprint about its reference point.
-        r = foot.norm(dim=-1).amax(-1)  # (B, N)
+        r = foot.norm(dim=-1).amax(-1)  # (B, N) bounding disc about the reference point
         unsafe = torch.zeros(b, n, dtype=torch.bool)
-        # Robot-robot entries (b, i, j, k) of A_i against A_j, then against B_j, whose bounding
-        # discs come within the margin; only those go to shapely.
-        pos_go = traj_go[..., :2]  # (B, N, L, 2)
-        cand = []
-        for tr in (traj_go, traj_brake):
-            d = (pos_go[:, :, None] - tr[:, None, :, :, :2]).norm(dim=-1)  # (B, N, N, L)
-            near = d - r[:, :, None, None] - r[:, None, :, None] <= m
-            near &= active[:, :, None, None]
-            near &= ~torch.eye(n, dtype=torch.bool)[None, :, :, None]
-            idx = near.nonzero()
-            if len(idx):
-                cand.append((idx, tr))
-        shapes, pairs = [], []
-        for idx, tr in cand:
-            bi, i, j, k = idx.unbind(-1)
-            pairs.append((bi, i))
-            wa = to_world(foot[bi, i], traj_go[bi, i, k])
-            wb = to_world(foot[bi, j], tr[bi, j, k])
-            shapes.append((wa, wb))
+        e0, e1 = ego[:, :, :-1, :2], ego[:, :, 1:, :2]  # (B, N, L, 2) each step's chord
+        mask = active[:, :, None, None] & seen[..., None]
+        mask &= ~torch.eye(n, dtype=torch.bool)[None, :, :, None]
+        body_a, body_b, a0, a1, c0, c1, rows = [], [], [], [], [], [], []
+        for tr in hyps:
+            near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
+                                    tr[:, None, :, :-1, :2], tr[:, None, :, 1:, :2],
+                                    r[:, None, :, None], m + self.tol_m) & mask
+            bi, i, j, k = near.nonzero().unbind(-1)
+            body_a.append(foot[bi, i])
+            body_b.append(foot[bi, j])
+            a0.append(ego[bi, i, k])
+            a1.append(ego[bi, i, k + 1])
+            c0.append(tr[bi, j, k])
+            c1.append(tr[bi, j, k + 1])
+            rows.append(bi * n + i)
         obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
             ov = obstacles.detach().cpu().to(torch.float64)  # (B, M, W, 2)
             oc = ov.mean(-2)
             orad = (ov - oc[..., None, :]).norm(dim=-1).amax(-1)  # (B, M)
-            d = (pos_go[:, :, None] - oc[:, None, :, None]).norm(dim=-1)  # (B, N, M, L)
-            near = (d - r[:, :, None, None] - orad[:, None, :, None] <= m) & active[:, :, None, None]
-            idx = near.nonzero()
-            if len(idx):
-                bi, i, j, k = idx.unbind(-1)
-                pairs.append((bi, i))
-                shapes.append((to_world(foot[bi, i], traj_go[bi, i, k]), ov[bi, j]))
-        if not shapes:
+            near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
+                                    oc[:, None, :, None], oc[:, None, :, None],
+                                    orad[:, None, :, None], m + self.tol_m)
+            near &= active[:, :, None, None]
+            bi, i, j, k = near.nonzero().unbind(-1)
+            zero = torch.zeros(len(bi), 3, dtype=ego.dtype)
+            body_a.append(foot[bi, i])
+            body_b.append(ov[bi, j])
+            a0.append(ego[bi, i, k])
+            a1.append(ego[bi, i, k + 1])
+            c0.append(zero)
+            c1.append(zero)
+            rows.append(bi * n + i)
+        flat = torch.cat(rows)
+        if not len(flat):
             return unsafe
-        wa = torch.cat([s[0] for s in shapes]).numpy()
-        wb_list = [s[1] for s in shapes]
-        width = max(x.shape[-2] for x in wb_list)
-        wb = torch.cat([torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)
-                        for x in wb_list]).numpy()
-        dist = shapely.distance(shapely.polygons(np.ascontiguousarray(wa)),
-                                shapely.polygons(np.ascontiguousarray(wb)))
-        bad = torch.as_tensor(dist <= m)
-        flat = torch.cat([p[0] * n + p[1] for p in pairs])
+        width = max(x.shape[-2] for x in body_a + body_b)
+        pad = lambda x: torch.cat([x, x[:, -1:].expand(-1, width - x.shape[1], -1)], 1)  # noqa: E731
+        ba, bb = torch.cat([pad(x) for x in body_a]), torch.cat([pad(x) for x in body_b])
+        a0, a1, c0, c1 = torch.cat(a0), torch.cat(a1), torch.cat(c0), torch.cat(c1)
+        # The margin at the control instants (each step's end) ...
+        wa = to_world(ba, a1).numpy()
+        wb = to_world(bb, c1).numpy()
+        dist = torch.as_tensor(shapely.distance(shapely.polygons(np.ascontiguousarray(wa)),
+                                                shapely.polygons(np.ascontiguousarray(wb))))
+        bad = dist <= m
+        # ... and no contact in between (the entries that keep the margin at the end).
+        rest = (~bad).nonzero()[:, 0]
+        if len(rest):
+            touch, _ = swept_contact(ba[rest], a0[rest], a1[rest], bb[rest], c0[rest], c1[rest],
+                                     0.0, self.tol_m, include_end=False)
+            bad[rest[touch]] = True
         unsafe.view(-1)[flat[bad]] = True
         return unsafe

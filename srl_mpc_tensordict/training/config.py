@@ -26,7 +26,7 @@ class TrainConfig:
         clip_epsilon, entropy_coeff, critic_coeff: ClipPPOLoss coefficients (0.2, 0.01, 1.0).
         lr, max_grad_norm: Adam learning rate and gradient clip norm (3e-4, 1.0).
         scenario, n_robots, num_envs: training worlds (random_polygon, 15 robots) batched per env.
-        seed: training seed (0; evaluation uses 100, validation ``val_seed``).
+        seed: training seed (0; never a held-out family of ``srl_mpc_tensordict.seeds``).
         collector: ``"multisync"`` (``MultiSyncCollector`` with ``workers`` processes of
             ``num_envs`` worlds each, one thread each; 1.6–1.7× the robot-frames/s of one process
             on 2 cores) or ``"sync"`` (one process, ``torchrl.collectors.Collector``).
@@ -34,7 +34,8 @@ class TrainConfig:
             (the cvxpylayers layer); rollout_solver: the solver of the no-grad collection and
             validation rollouts (``"daqp"``, or ``"layer"`` for the layer's own).
         val_every: validate every this many batches (0 = never); val_episodes, val_robots,
-            val_seed: validation episodes on their own seed family (never seed 100).
+            val_seed: validation episodes on their own seed family (a validation family, never
+                the paper seed 100, the test family or the training seed).
         ckpt_every: Lightning checkpoint every this many batches (resume points).
         collect_timeout_s: watchdog [s]: a collector that gives no batch (or does not take new
             weights) within this time is replaced by a new one, at most 3 times (0 = off).
@@ -126,8 +127,16 @@ class TrainConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
-        if self.val_seed == 100:
-            raise ValueError("TrainConfig: val_seed=100 is the test seed; pick another family")
+        from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
+
+        if self.seed in HELD_OUT:
+            raise ValueError(f"TrainConfig: seed={self.seed} is a held-out family (validation "
+                             f"{list(VALIDATION_SEEDS)}, paper {PAPER_SEED}, test {TEST_SEED}); "
+                             "training draws its worlds from any other seed (default 0)")
+        if self.val_seed in (PAPER_SEED, TEST_SEED) or self.val_seed == self.seed:
+            raise ValueError(f"TrainConfig: val_seed={self.val_seed} must be a validation family "
+                             f"(e.g. {list(VALIDATION_SEEDS)}), not the paper seed {PAPER_SEED}, "
+                             f"the test family {TEST_SEED} or the training seed {self.seed}")
         if not self.collect_timeout_s >= 0:
             raise ValueError(f"TrainConfig: collect_timeout_s={self.collect_timeout_s} must be "
                              ">= 0 (0 = no watchdog)")
