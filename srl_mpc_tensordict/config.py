@@ -8,6 +8,7 @@ use (chosen by measurement, see ``docs/reproduction.md``).
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 
 
@@ -32,6 +33,7 @@ class RobotLimits:
     dt_s: float = 0.1
 
     def __post_init__(self):
+        check_field_types("RobotLimits", self)
         if not self.v_min_mps < self.v_max_mps:
             raise ValueError(
                 f"RobotLimits: v_min_mps={self.v_min_mps} must be < v_max_mps={self.v_max_mps}"
@@ -138,6 +140,7 @@ class Formulation:
     guard_margin_m: float = 0.005
 
     def __post_init__(self):
+        check_field_types("Formulation", self)
         _choice("reference", self.reference, ("path", "goal"))
         _choice("nominal", self.nominal, ("last_control", "previous_plan"))
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
@@ -286,6 +289,7 @@ class RewardConfig:
     timeout: float = 0.0
 
     def __post_init__(self):
+        check_field_types("RewardConfig", self)
         if self.barrier not in ("own", "fixed"):
             raise ValueError(f"RewardConfig: barrier={self.barrier!r} is not allowed; "
                              "allowed: 'own', 'fixed'")
@@ -296,9 +300,47 @@ class RewardConfig:
             raise ValueError(f"RewardConfig: timeout={self.timeout} must be >= 0 (a penalty)")
 
 
+# What a field annotated ``int`` / ``float`` / ``bool`` / ``str`` accepts, and how to name it.
+_KINDS = {
+    "int": (numbers.Integral, "an int"),
+    "float": (numbers.Real, "a real number (int or float)"),
+    "bool": (bool, "a bool (True/False)"),
+    "str": (str, "a str"),
+}
+
+
+def check_field_types(owner: str, obj) -> None:
+    """Raise a TypeError naming the field, the value and the expected type where a dataclass
+    field annotated ``int``, ``float``, ``bool`` or ``str`` (optionally ``| None``) holds
+    something else (a bool is no number here); fields of other types are left alone."""
+    for f in dataclasses.fields(obj):
+        kinds = [k.strip() for k in str(f.type).split("|")]
+        value = getattr(obj, f.name)
+        if value is None and "None" in kinds:
+            continue
+        kind = next((k for k in kinds if k in _KINDS), None)
+        if kind is None:
+            continue
+        cls, what = _KINDS[kind]
+        if not isinstance(value, cls) or (isinstance(value, bool) and kind != "bool"):
+            allowed = f"{what} or None" if "None" in kinds else what
+            raise TypeError(f"{owner}: {f.name}={value!r} must be {allowed}")
+
+
+def check_int(owner: str, name: str, value, minimum: int) -> int:
+    """``value`` as an int; a TypeError for a non-integer (or bool), a ValueError below
+    ``minimum``, both naming ``owner``, the field and the value."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{owner}: {name}={value!r} must be an int >= {minimum}")
+    if value < minimum:
+        raise ValueError(f"{owner}: {name}={value!r} must be an int >= {minimum}")
+    return int(value)
+
+
 def _choice(name: str, value, allowed):
     if value not in allowed:
         raise ValueError(f"Formulation: {name}={value!r} is not allowed; allowed: {allowed}")
 
 
-__all__ = ["MANUAL_INITIAL", "Formulation", "ParamSpace", "RewardConfig", "RobotLimits", "field"]
+__all__ = ["MANUAL_INITIAL", "Formulation", "ParamSpace", "RewardConfig", "RobotLimits",
+           "check_field_types", "check_int", "field"]

@@ -35,7 +35,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from .. import keys as K
-from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits
+from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits, check_int
 from ..geometry.gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
 from .detour import ParkedDetour
@@ -106,8 +106,10 @@ class PolygonCrowdEnv(EnvBase):
     ):
         if mode not in ("evaluation", "training"):
             raise ValueError(f"mode={mode!r} is not allowed; allowed: 'evaluation', 'training'")
-        if num_envs < 1:
-            raise ValueError(f"num_envs={num_envs} must be >= 1")
+        num_envs = check_int("make_env", "num_envs", num_envs, 1)
+        seed = check_int("make_env", "seed", seed, 0)
+        if scenario != "custom":  # a custom world has as many robots as it lists
+            n_robots = check_int("make_env", "n_robots", n_robots, 1)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         self.mode = mode
@@ -380,7 +382,14 @@ class PolygonCrowdEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         lim, rc = self.limits, self.reward_cfg
         b, n = self.batch_size[0], self.n_robots
-        action = tensordict.get(K.ACTION).to(torch.float64).reshape(b, n, 2)
+        action = tensordict.get(K.ACTION, None)
+        if action is None:
+            raise KeyError(f"env.step: the tensordict has no {K.ACTION!r}; expected the controls "
+                           f"(v, omega) of shape (B, N, 2) = {(b, n, 2)}")
+        if tuple(action.shape) != (b, n, 2):
+            raise ValueError(f"env.step: {K.ACTION!r} has shape {tuple(action.shape)}; expected "
+                             f"(B, N, 2) = {(b, n, 2)}")
+        action = action.to(torch.float64)
         active = ~(self._arrived | self._collided)
         bad = ~torch.isfinite(action).all(-1) & active
         if bad.any():

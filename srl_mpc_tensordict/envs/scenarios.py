@@ -17,6 +17,8 @@ import shapely
 from ..geometry.polygon import random_polygon, validate_polygon
 
 SCENARIOS = ("random_polygon", "cross", "nonconvex", "circular", "traffic", "custom")
+ROBOT_FIELDS = ("start", "goal", "footprint")  # the fields of one custom robot (SPEC §8)
+WORLD_FILE_FIELDS = ("robots", "obstacles")  # the top-level keys of a YAML world file
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,13 @@ class _Placer:
 def _heading(start_xy, goal) -> float:
     d = np.asarray(goal) - np.asarray(start_xy)
     return float(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-9 else 0.0
+
+
+def _parked_pose(start, goal, tolerance_m: float) -> tuple[float, float, float]:
+    """Where a custom robot parks: on its goal, heading as it drove there (start → goal), or with
+    its start heading where it starts within the arrival radius and parks at once."""
+    far = np.hypot(*(np.asarray(goal) - start[:2])) >= tolerance_m
+    return float(goal[0]), float(goal[1]), _heading(start[:2], goal) if far else float(start[2])
 
 
 def _sample_world(rng, n, cfg: WorldConfig, draw, obstacles=(), name="random_polygon") -> Layout:
@@ -234,30 +243,53 @@ def sample_layout(name: str, n_robots: int, rng: np.random.Generator, cfg: World
 def custom_layout(robots: list[dict], obstacles: list | None = None,
                   cfg: WorldConfig | None = None) -> Layout:
     """Validate explicit robots ``{"start": [x, y, θ], "goal": [x, y], "footprint": [[x, y], ...]}``
-    and convex obstacle parts (world frame); errors name the robot or obstacle."""
+    and convex obstacle parts (world frame); errors name the robot or obstacle. Starts and goals
+    lie in the workspace [0, size_m]²; starts must not overlap, nor the robots parked on their
+    goals (less than ``clearance_m`` apart)."""
     cfg = cfg or WorldConfig()
     if not robots:
         raise ValueError("custom world: 'robots' must list at least one robot")
     obs = [validate_polygon(o, f"obstacle {j}") for j, o in enumerate(obstacles or [])]
     starts, goals, feet = [], [], []
+    size = cfg.size_m
     for i, r in enumerate(robots):
-        missing = {"start", "goal", "footprint"} - set(r)
+        if not isinstance(r, dict):
+            raise ValueError(f"robot {i}: must be a mapping with fields {sorted(ROBOT_FIELDS)}, "
+                             f"got {r!r}")
+        missing = set(ROBOT_FIELDS) - set(r)
         if missing:
             raise ValueError(f"robot {i}: missing fields {sorted(missing)}")
+        unknown = sorted(set(r) - set(ROBOT_FIELDS), key=str)
+        if unknown:
+            raise ValueError(f"robot {i}: unknown fields {unknown}; allowed: "
+                             f"{sorted(ROBOT_FIELDS)}")
         start = np.asarray(r["start"], dtype=float)
         goal = np.asarray(r["goal"], dtype=float)
         if start.shape != (3,) or not np.isfinite(start).all():
             raise ValueError(f"robot {i}: start must be finite [x, y, theta], got {r['start']}")
         if goal.shape != (2,) or not np.isfinite(goal).all():
             raise ValueError(f"robot {i}: goal must be finite [x, y], got {r['goal']}")
+        for what, xy in (("start", start[:2]), ("goal", goal)):
+            if not ((xy >= 0) & (xy <= size)).all():
+                raise ValueError(f"robot {i}: {what}={r[what]} lies outside the workspace; x and "
+                                 f"y must be in [0, {size}] m (WorldConfig.size_m)")
         feet.append(validate_polygon(r["footprint"], f"robot {i} footprint"))
         starts.append(start)
         goals.append(goal)
     polys = [_poly(f, s) for f, s in zip(feet, starts)]
+    parked = [_poly(f, _parked_pose(s, g, cfg.goal_tolerance_m))
+              for f, s, g in zip(feet, starts, goals)]
     for i in range(len(polys)):
         for j in range(i + 1, len(polys)):
             if polys[i].intersects(polys[j]):
                 raise ValueError(f"custom world: starts of robot {i} and robot {j} overlap")
+            gap = parked[i].distance(parked[j])
+            if gap < cfg.clearance_m - 1e-9:
+                raise ValueError(
+                    f"custom world: goals of robot {i} and robot {j} are too close: parked there, "
+                    f"their footprints are {gap:.3f} m apart; allowed: >= clearance_m="
+                    f"{cfg.clearance_m} m (parked robots must not overlap)"
+                )
         for j, o in enumerate(obs):
             po = shapely.Polygon(o)
             if polys[i].intersects(po):
@@ -275,6 +307,13 @@ def load_world_file(path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"world file {str(path)!r} does not exist")
     data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"world file {str(path)!r}: must be a mapping with keys "
+                         f"{sorted(WORLD_FILE_FIELDS)}, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(WORLD_FILE_FIELDS), key=str)
+    if unknown:
+        raise ValueError(f"world file {str(path)!r}: unknown keys {unknown}; allowed: "
+                         f"{sorted(WORLD_FILE_FIELDS)}")
     if "robots" not in data:
         raise ValueError(f"world file {str(path)!r}: missing top-level 'robots' list")
     return {"robots": data["robots"], "obstacles": data.get("obstacles", [])}

@@ -11,6 +11,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
+from ..config import check_int
 
 COLUMNS = ("controller", "scenario", "robots", "episodes", "seed", "success", "collision", "timeout",
            "time_mean", "time_std", "speed_mean", "speed_std", "path_mean", "path_std")
@@ -98,6 +99,9 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
         for w in rec_worlds:
             frames[chunk[w]] = [frame_from_td(td, w)]
         done = torch.zeros(b, dtype=torch.bool)
+        # The world step at which each world became done: a world that finishes before the rest
+        # of its chunk keeps its own count (records do not depend on how episodes are batched).
+        done_step = torch.full((b,), -1, dtype=torch.long)
         for _ in range(limit):
             with torch.no_grad():
                 t0 = time.perf_counter()
@@ -111,7 +115,9 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
                     if K.PLAN_STATES in td.keys(True):
                         fr["plan"] = td.get(K.PLAN_STATES)[w].detach().cpu().double()
                     frames[chunk[w]].append(fr)
-            done = done | nxt.get("done").reshape(b).cpu()
+            now_done = nxt.get("done").reshape(b).cpu()
+            done_step = torch.where(now_done & ~done, base._world_steps.cpu(), done_step)
+            done = done | now_done
             if callback is not None:
                 callback(td)
             td = step_mdp(td)
@@ -122,10 +128,11 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
             arrived = base._arrived[w].cpu()
             collided = bool(st["collision"][w])
             steps = st["arrive_step"][w]
+            world_steps = int(done_step[w]) if done_step[w] >= 0 else int(base._world_steps[w])
             outcome = "collision" if collided else "success" if bool(arrived.all()) else "timeout"
             records.append({
                 "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
-                "collided": int(base._collided[w].sum()), "steps": int(base._world_steps[w]),
+                "collided": int(base._collided[w].sum()), "steps": world_steps,
                 "times_s": (steps[arrived].double() * dt).numpy(),
                 "paths_m": st["path_m"][w][arrived].numpy(),
                 "speed_sum": float(st["speed_sum"][w].sum()),
@@ -160,7 +167,7 @@ def evaluate(
         scenario: scenario name, ``"custom"`` (pass ``env_kwargs={"robots": ..., "obstacles": ...}``)
             or a YAML world path.
         n_robots, episodes, seed: episode e is world ``(scenario, n_robots, seed, e)``.
-        num_envs: worlds simulated in parallel (default min(episodes, 16)); results do not depend
+        num_envs: worlds simulated in parallel (None = min(episodes, 16)); results do not depend
             on it.
         perturbation, level: robustness perturbation (``"noise"`` σ [m], ``"action_delay"`` or
             ``"param_delay"`` K [steps]).
@@ -174,14 +181,16 @@ def evaluate(
     from ..envs import make_env
     from ..modules.registry import make_controller
 
+    episodes = check_int("evaluate", "episodes", episodes, 1)
+    n_robots = check_int("evaluate", "n_robots", n_robots, 1)
     name = controller if isinstance(controller, str) else getattr(controller, "name", "custom")
     if isinstance(controller, str):
         controller = make_controller(controller, **controller_overrides)
     elif controller_overrides:
         raise ValueError(f"evaluate: controller overrides {sorted(controller_overrides)} need a name")
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes} must be >= 1")
-    num_envs = num_envs or min(episodes, 16)
+    if num_envs is None:
+        num_envs = min(episodes, 16)
+    num_envs = check_int("evaluate", "num_envs", num_envs, 1)
     kwargs = dict(env_kwargs or {})
     if hasattr(controller, "env_kwargs"):  # a registry Controller: formulation and λ space
         env_kw = controller.env_kwargs()

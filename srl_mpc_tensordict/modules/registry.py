@@ -8,6 +8,7 @@ builds the env (nominal, reference, GSFs) with the same choices.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
@@ -54,6 +55,22 @@ def _formulation(formulation, fields: dict) -> Formulation:
     if isinstance(formulation, Formulation):
         return formulation.replace(**fields) if fields else formulation
     return Formulation.preset(formulation, **fields)
+
+
+def _check_lambda(controller: str, lam: dict) -> None:
+    """Refuse a fixed λ component that is no real number or lies outside Λ (the ``ParamSpace``
+    low/high box every λ of SPEC §5 lives in)."""
+    space = ParamSpace()
+    for i, key in enumerate(("w_p", "w_u", "d_safe")):
+        if key not in lam:
+            continue
+        value, lo, hi = lam[key], space.low[i], space.high[i]
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise TypeError(f"make_controller({controller!r}): {key}={value!r} must be a real "
+                            f"number in [{lo}, {hi}]")
+        if not lo <= value <= hi:
+            raise ValueError(f"make_controller({controller!r}): {key}={value!r} is outside the "
+                             f"allowed range [{lo}, {hi}] (ParamSpace low/high)")
 
 
 def make_controller(name: str, formulation: str | Formulation | None = None, **overrides):
@@ -104,6 +121,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
                             **f_fields)
     form = _formulation(formulation, f_fields)
     lam = {k: overrides.pop(k) for k in ("w_p", "w_u", "d_safe") if k in overrides}
+    _check_lambda(name, lam)
     if name == "rule_mpc":
         base = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), RULE_BASE_PARAMS))
         params: TensorDictModuleBase = StuckRuleParams(base=base, switched=RULE_SWITCHED_PARAMS,

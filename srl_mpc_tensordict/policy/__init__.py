@@ -173,6 +173,14 @@ def read_policy_checkpoint(path=None) -> dict:
         raise ValueError(f"srl_mpc checkpoint={str(path)!r} has format={fmt!r}; expected "
                          f"{CHECKPOINT_FORMAT!r} (a Lightning .ckpt? export it with "
                          "lightning_jobs/train.py --export)")
+    # A diverged run can save NaN weights; such a policy would still "drive" (NaN Δλ is clipped
+    # away downstream), so refuse it here rather than score it.
+    for name, value in (ckpt.get("state_dict") or {}).items():
+        if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise ValueError(f"srl_mpc checkpoint={str(path)!r}: parameter {name!r} has {bad} of "
+                             f"{value.numel()} values not finite (NaN/inf); every weight must be "
+                             "finite (a diverged training run?)")
     return ckpt
 
 
