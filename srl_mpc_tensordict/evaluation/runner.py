@@ -133,6 +133,8 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
             records.append({
                 "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
                 "collided": int(base._collided[w].sum()), "steps": world_steps,
+                # robots whose contact fell between two control instants (continuous check)
+                "swept_contacts": int(st["swept_contacts"][w]),
                 "times_s": (steps[arrived].double() * dt).numpy(),
                 "paths_m": st["path_m"][w][arrived].numpy(),
                 "speed_sum": float(st["speed_sum"][w].sum()),
