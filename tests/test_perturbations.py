@@ -343,3 +343,40 @@ def test_delay_compensation_changes_the_plan_and_refuses_baselines():
     assert SRLMPCModule not in [m.__class__ for m in comp.module]  # wrapped
     with pytest.raises(ValueError, match="compensate=True needs a controller with an MPC stage"):
         make_perturbation("action_delay", 1, make_controller("orca"), compensate=True)
+
+
+def test_delay_compensation_uses_only_the_robots_own_queued_commands():
+    """Decentralised (SPEC §9): with delay compensation a robot predicts from its own queued
+    commands; changing the other robots' queued commands leaves its command unchanged."""
+    import math
+
+    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+
+    robots = []
+    for i in range(4):
+        a = i * math.pi / 2
+        robots.append({"start": [5 + 1.1 * math.cos(a), 5 + 1.1 * math.sin(a), a + math.pi],
+                       "goal": [5 - 3 * math.cos(a), 5 - 3 * math.sin(a)], "footprint": SQ})
+    ctrl, transforms = make_perturbation("action_delay", 2, make_controller("manual_mpc"),
+                                         compensate=True)
+    wrapper = next(m for m in ctrl.module if isinstance(m, DelayCompensatedMPC))
+    env = make_env("custom", robots=robots, transforms=transforms)
+    td = env.reset()
+    ctrl.reset()
+    guarded = 0
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(8):
+        queue = wrapper._queue.clone() if wrapper._queue is not None else None
+        ref = ctrl(td.clone())
+        guarded += int(ref[K.GUARD].sum())
+        if queue is not None:
+            for i in range(4):
+                wrapper._queue = queue.clone()
+                others = torch.rand(queue.shape, generator=gen, dtype=queue.dtype) * 2 - 0.5
+                keep = torch.arange(4) == i
+                wrapper._queue[:, :, ~keep] = others[:, :, ~keep]
+                out = ctrl(td.clone())
+                assert torch.equal(out[K.ACTION][:, i], ref[K.ACTION][:, i])
+            wrapper._queue = torch.cat([queue[1:], ref[K.ACTION].detach().to(queue.dtype)[None]])
+        td = step_mdp(env.step(ref))
+    assert guarded > 0  # the guard had decisions to make
