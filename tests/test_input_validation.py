@@ -179,3 +179,31 @@ def test_episode_records_do_not_depend_on_how_episodes_are_batched():
                 assert np.array_equal(a[key], b[key]), (a["episode"], key)
             else:
                 assert a[key] == b[key], (a["episode"], key, a[key], b[key])
+
+
+@pytest.mark.parametrize("seed", [100, 1000, 2000, 9000])
+def test_training_refuses_a_held_out_seed_family(seed):
+    from srl_mpc_tensordict.training.config import TrainConfig
+
+    with pytest.raises(ValueError, match=f"seed={seed} is a held-out family"):
+        TrainConfig(seed=seed)
+
+
+@pytest.mark.parametrize("val_seed", [100, 9000, 0])
+def test_validation_refuses_the_paper_test_and_training_seeds(val_seed):
+    from srl_mpc_tensordict.training.config import TrainConfig
+
+    with pytest.raises(ValueError, match=f"val_seed={val_seed} must be a validation family"):
+        TrainConfig(val_seed=val_seed)
+
+
+def test_seed_families_resolve_by_name_and_refuse_bad_values():
+    from srl_mpc_tensordict.seeds import FAMILIES, family_of, resolve_seed
+
+    assert resolve_seed("test") == 9000 and resolve_seed("paper") == 100
+    assert resolve_seed("17") == 17
+    assert family_of(9000) == "test" and family_of(2000) == "validation" and family_of(3) == "train"
+    assert len(set(FAMILIES.values())) == len(FAMILIES)  # disjoint
+    for bad in ("tset", -1, 1.5, True):
+        with pytest.raises(ValueError, match="seed="):
+            resolve_seed(bad)

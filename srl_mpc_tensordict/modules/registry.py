@@ -12,7 +12,7 @@ import numbers
 
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
-from ..config import Formulation, ParamSpace, RobotLimits
+from ..config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
 
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
 BASELINES = ("orca", "avocado", "vo_polytope")
@@ -98,6 +98,10 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
 
         cls = {"orca": baselines.OrcaController, "avocado": baselines.AvocadoController,
                "vo_polytope": baselines.VOPolytopeController}[name]
+        # Decentralised (SPEC §9): a VO robot reads the robots within the sensing range only
+        # (their centres within it; the MPC's rule, ``geometry/sensing.py``, also counts a
+        # robot whose footprint reaches into it, so the VO robots never see more).
+        overrides.setdefault("neighbor_dist_m", SENSING_RANGE_M)
         return Controller(name, cls(limits, **overrides), formulation=Formulation())
 
     from .guard import BrakeGuard
