@@ -11,6 +11,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
+from .diagnostics import CAUSES, episode_cause
 from ..config import check_int
 
 COLUMNS = ("controller", "scenario", "robots", "episodes", "seed", "success", "collision", "timeout",
@@ -48,7 +49,9 @@ def summarize(records: list[dict], controller: str, scenario: str, robots: int, 
     speed_mean = s1 / frames if frames else float("nan")
     speed_std = math.sqrt(max(s2 / frames - speed_mean**2, 0.0)) if frames else float("nan")
     rate = lambda key: 100.0 * sum(r["outcome"] == key for r in records) / max(n, 1)  # noqa: E731
-    return {
+    causes = {f"cause_{c}": 100.0 * sum(r.get("cause") == c for r in records) / max(n, 1)
+              for c in CAUSES if c != "success"}
+    return {**causes,
         "controller": controller, "scenario": scenario, "robots": robots, "episodes": n,
         "seed": seed, "success": rate("success"), "collision": rate("collision"),
         "timeout": rate("timeout"), "time_mean": _mean(times), "time_std": _std(times),
@@ -130,11 +133,13 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
             steps = st["arrive_step"][w]
             world_steps = int(done_step[w]) if done_step[w] >= 0 else int(base._world_steps[w])
             outcome = "collision" if collided else "success" if bool(arrived.all()) else "timeout"
+            swept = int(st["swept_contacts"][w])
             records.append({
                 "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
                 "collided": int(base._collided[w].sum()), "steps": world_steps,
                 # robots whose contact fell between two control instants (continuous check)
-                "swept_contacts": int(st["swept_contacts"][w]),
+                "swept_contacts": swept,
+                "cause": episode_cause(base, w, outcome, swept),
                 "times_s": (steps[arrived].double() * dt).numpy(),
                 "paths_m": st["path_m"][w][arrived].numpy(),
                 "speed_sum": float(st["speed_sum"][w].sum()),

@@ -118,6 +118,17 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
                     f"| {c} | {n} | {r['time_mean']:.2f} ± {r['time_std']:.2f} | "
                     f"{r['speed_mean']:.2f} ± {r['speed_std']:.2f} | {r['path_mean']:.2f} ± "
                     f"{r['path_std']:.2f} | {r.get('ctrl_ms_mean', float('nan')):.3f} |")
+    caused = [r for r in rows if "cause_stuck_in_open" in r]
+    if caused:
+        from .diagnostics import CAUSES
+
+        names = [c for c in CAUSES if c != "success"]
+        lines += ["", "Failures by cause (% of episodes; `srl_mpc_tensordict/evaluation/"
+                  "diagnostics.py`):", "", "| controller | N | " + " | ".join(names) + " |",
+                  "| --- | --- |" + " --- |" * len(names)]
+        for r in caused:
+            lines.append(f"| {r['controller']} | {r['robots']} | "
+                         + " | ".join(f"{r[f'cause_{c}']:.0f}" for c in names) + " |")
     return "\n".join(lines) + "\n"
 
 
