@@ -154,7 +154,7 @@ class Formulation:
     static_d_safe_range_m: float | None = 1.0
     guard: bool = True
     guard_margin_m: float = 0.005
-    guard_neighbor_model: str = "speed"
+    guard_neighbor_model: str = "increments"
     sensing_range_m: float | None = SENSING_RANGE_M
 
     def __post_init__(self):
@@ -228,7 +228,7 @@ class Formulation:
             "static_d_safe_range_m": 1.0,
             "guard": False,
             "guard_margin_m": 0.005,
-            "guard_neighbor_model": "speed",
+            "guard_neighbor_model": "increments",
             "sensing_range_m": SENSING_RANGE_M,
         }
         base.update(overrides)

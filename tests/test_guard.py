@@ -349,3 +349,14 @@ def test_guard_checks_between_the_control_instants():
     assert min(instants) > 0.005
     # ... yet it passes through the bar between instants 1 and 2
     assert guard(_td(state, vel, foot, goal, cmd.clone(), stopped)).get(GUARD)[0, 0, 0]
+
+
+@pytest.mark.parametrize("model", ["speed", "increments"])
+def test_neighbour_models_that_cover_speeding_up_keep_an_accelerating_crowd_apart(model):
+    """The converging crowd accelerates every step: a guard that assumes its neighbours hold
+    their last velocity ("keep") lets them collide; the models that cover a speed-up do not."""
+    foot, state, goal = _crowd(0)
+    keep, _ = _drive(BrakeGuard(LIM, margin_m=0.02, neighbor_model="keep"), foot, state, goal)
+    assert keep.min() == 0.0
+    covered, _ = _drive(BrakeGuard(LIM, margin_m=0.02, neighbor_model=model), foot, state, goal)
+    assert covered.min() >= 0.02 - 1e-9

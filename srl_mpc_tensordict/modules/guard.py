@@ -109,7 +109,7 @@ class BrakeGuard(TensorDictModuleBase):
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
-                 tol_m: float = 1e-3, neighbor_model: str = "speed"):
+                 tol_m: float = 1e-3, neighbor_model: str = "increments"):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
