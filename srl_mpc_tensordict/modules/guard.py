@@ -12,10 +12,12 @@ instants, and never touches one in between (the continuous check of ``geometry/c
 - **A_i** "go, then brake": robot i applies its command once (after the env's bounds and
   increment limits) and then brakes at the increment limits (v, ω → 0 by dv_max, dω_max per step);
 - **B_i** "brake now": robot i brakes from its last applied control (what it does otherwise);
-- neighbour j "keeps going": it holds its last applied velocity for one step and then brakes;
+- neighbour j "goes on": it applies a control near its last applied velocity for one step and
+  then brakes (``neighbor_model``: any corner of its increment box by default; its last
+  velocity alone with ``"keep"``);
 - neighbour j "brakes now".
 
-Robot i keeps its command iff A_i clears both neighbour hypotheses and every obstacle part at
+Robot i keeps its command iff A_i clears every neighbour hypothesis and every obstacle part at
 every step k = 1..L (L = steps to stand still from the fastest control; stopped robots and
 obstacles are a fixed footprint). Otherwise it brakes (B_i). Robot i stops at its own goal
 region on the way (the env parks it); a neighbour's goal is not sensed, so it is never assumed to
@@ -23,9 +25,9 @@ park.
 
 What this guarantees: with the shared-command guard this replaces (every robot read the others'
 commands of the same step), A_i vs A_j was checked and an induction gave no contact at all. A
-robot cannot know A_j, so the guarantee now holds against neighbours that do one of the two
-hypotheses; a neighbour that changes its velocity within its increment bounds is not covered
-(measured: the two guards differed in 2 of 9,763 decisions at N = 25). With an action delay of K
+robot cannot know A_j, so the guarantee now holds against neighbours that do one of the
+hypotheses; a neighbour whose control falls between the corners of its increment box is not
+covered (``docs/protocol.md`` has the validation figures of each model). With an action delay of K
 steps the robot knows its own queued commands (``DelayCompensatedMPC`` passes them as the lead):
 A_i and B_i then start after them, and the neighbours' hypotheses are advanced K steps. The guard
 predicts with the env's model (unicycle, Δt steps, the same limits and arrival radius:
