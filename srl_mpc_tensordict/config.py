@@ -46,6 +46,8 @@ class RobotLimits:
 # The sensing range of every robot (SPEC §9): chosen on the validation families
 # (docs/reproduction.md, "Decentralised information").
 SENSING_RANGE_M = 3.0
+# The largest actuation latency a robot estimates [steps] (modules/latency.py).
+LATENCY_MAX_STEPS = 3
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,10 @@ class Formulation:
             from its last applied velocity: ``"keep"`` (hold it), ``"speed"`` (hold it or speed
             up by dv_max) or ``"increments"`` (any corner of its increment box); braking now is
             always included.
+        latency_max_steps: each robot estimates its own actuation latency, up to this many
+            steps, from its applied velocity and its command history, and plans and guards from
+            where its queued commands take it (``modules/latency.py``; 0 = off: the command is
+            assumed to act at once).
 
     Information (SPEC §9):
         sensing_range_m: a robot senses another robot when that robot's bounding disc comes
@@ -155,6 +161,7 @@ class Formulation:
     guard: bool = True
     guard_margin_m: float = 0.005
     guard_neighbor_model: str = "increments"
+    latency_max_steps: int = LATENCY_MAX_STEPS
     sensing_range_m: float | None = SENSING_RANGE_M
 
     def __post_init__(self):
@@ -187,6 +194,9 @@ class Formulation:
             if value is not None and not value >= 0:
                 allowed = "None (off) or >= 0" if name in optional else ">= 0"
                 raise ValueError(f"Formulation: {name}={value} must be {allowed}")
+        if not self.latency_max_steps >= 0:
+            raise ValueError(f"Formulation: latency_max_steps={self.latency_max_steps} must be "
+                             ">= 0 (0 = off)")
         if self.sensing_range_m is not None and not self.sensing_range_m > 0:
             raise ValueError(f"Formulation: sensing_range_m={self.sensing_range_m} must be None "
                              "(every robot) or > 0")
@@ -229,6 +239,8 @@ class Formulation:
             "guard": False,
             "guard_margin_m": 0.005,
             "guard_neighbor_model": "increments",
+            # a no-op without latency (bit-identical rollouts), so the literal reading has it too
+            "latency_max_steps": LATENCY_MAX_STEPS,
             "sensing_range_m": SENSING_RANGE_M,
         }
         base.update(overrides)

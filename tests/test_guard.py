@@ -41,6 +41,16 @@ def _min_distance(foot, state, obstacles=None):
     return min(d)
 
 
+def _flat(controller):
+    """A controller's stages, with the latency wrapper's MPC and guard in its place."""
+    from srl_mpc_tensordict.modules.latency import LatencyAdaptiveMPC
+
+    out = []
+    for m in controller.module:
+        out += list(m.module) if isinstance(m, LatencyAdaptiveMPC) else [m]
+    return out
+
+
 def _crowd(seed, n=8):
     """n random convex robots on a 3 m circle, facing the centre, goals far across."""
     rng = np.random.default_rng(seed)
@@ -178,11 +188,11 @@ def test_guard_rejects_bad_input():
 
 def test_guard_is_a_stage_of_every_mpc_controller_by_default_and_off_in_the_literal_reading():
     for name in ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc"):
-        stages = [type(m).__name__ for m in make_controller(name).module]
+        stages = [type(m).__name__ for m in _flat(make_controller(name))]
         assert stages[-1] == "BrakeGuard", (name, stages)
-        literal = [type(m).__name__ for m in make_controller(name, formulation="literal").module]
+        literal = [type(m).__name__ for m in _flat(make_controller(name, formulation="literal"))]
         assert "BrakeGuard" not in literal
-        off = [type(m).__name__ for m in make_controller(name, guard=False).module]
+        off = [type(m).__name__ for m in _flat(make_controller(name, guard=False))]
         assert "BrakeGuard" not in off
 
 
@@ -192,7 +202,7 @@ def test_noise_perturbation_shows_the_guard_the_shifted_neighbours():
     from srl_mpc_tensordict.envs.perturbations import NoisyNeighbourStates, make_perturbation
 
     ctrl, _ = make_perturbation("noise", 0.1, make_controller("manual_mpc"))
-    last = ctrl.module[-1]
+    last = _flat(ctrl)[-1]
     assert isinstance(last, NoisyNeighbourStates) and isinstance(last.module, BrakeGuard)
     # The shifted copies change what the guard decides: a robot that is clear by 0.15 m is not
     # clear once its neighbour is drawn closer in some copies.
@@ -223,7 +233,7 @@ def test_delay_compensation_runs_the_guard_from_the_predicted_state_and_queues_i
     assert isinstance(stage, DelayCompensatedMPC)
     assert [type(m).__name__ for m in stage.mpc.module] == ["SRLMPCModule", "BrakeGuard"]
     plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
-    assert type(plain.module[-1]).__name__ == "BrakeGuard"  # uncompensated: unchanged
+    assert type(_flat(plain)[-1]).__name__ == "BrakeGuard"  # uncompensated: unchanged
 
     # Robot 0 drives at a parked robot 1. Now it is 0.15 m clear after going on and braking; the
     # two queued full-speed commands bring it 0.2 m closer first, so the guard must brake.

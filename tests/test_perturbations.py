@@ -156,7 +156,7 @@ def test_param_delay_mpc_sees_lambda_k_steps_earlier_env_carries_current(k):
 
 def test_param_delay_changes_rule_controller_only_through_lambda():
     ctrl, _ = make_perturbation("param_delay", 2, make_controller("manual_mpc"), seed=0)
-    assert any(isinstance(m, DelayedParamsMPC) for m in ctrl.module)
+    assert any(isinstance(m, DelayedParamsMPC) for m in ctrl.modules())
     ref = _rollout(None, None, controller="manual_mpc")
     out = _rollout("param_delay", 2, controller="manual_mpc")
     # manual_mpc's λ is constant: a delayed copy of it is the same λ.
@@ -339,7 +339,7 @@ def test_delay_compensation_changes_the_plan_and_refuses_baselines():
 
     plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
     comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
-    assert SRLMPCModule in [m.__class__ for m in plain.module]
+    assert SRLMPCModule in [m.__class__ for m in plain.modules()]
     assert SRLMPCModule not in [m.__class__ for m in comp.module]  # wrapped
     with pytest.raises(ValueError, match="compensate=True needs a controller with an MPC stage"):
         make_perturbation("action_delay", 1, make_controller("orca"), compensate=True)

@@ -422,18 +422,23 @@ class _GuardedMPC(TensorDictSequential):
 
 def _merge_guard(module: nn.Module) -> nn.Module:
     """A copy of a controller sequence with each (MPC stage, BrakeGuard) pair as a
-    :class:`_GuardedMPC` (the module itself where there is none)."""
+    :class:`_GuardedMPC` (the module itself where there is none). A
+    :class:`~srl_mpc_tensordict.modules.latency.LatencyAdaptiveMPC` gives up its stages: a known
+    delay is compensated instead of estimated."""
     from ..modules.guard import BrakeGuard
+    from ..modules.latency import LatencyAdaptiveMPC
 
     if not isinstance(module, TensorDictSequential) or isinstance(module.module, nn.ModuleDict):
         return module
-    children, out = list(module.module), []
+    children, out = [], []
+    for m in module.module:
+        children += list(m.module) if isinstance(m, LatencyAdaptiveMPC) else [m]
     for m in children:
         if isinstance(m, BrakeGuard) and out and _is_mpc_stage(out[-1]):
             out[-1] = _GuardedMPC(out[-1], m)
         else:
             out.append(m)
-    if len(out) == len(children):
+    if len(out) == len(children) == len(module.module):
         return module
     new = copy.copy(module)
     new._modules = dict(module._modules)

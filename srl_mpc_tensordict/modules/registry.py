@@ -135,5 +135,18 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
             raise ValueError(f"make_controller({name!r}): unknown options {sorted(overrides)}")
         w = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), MANUAL_PARAMS))
         params = ConstantParams(*w)
-    return Controller(name, params, SRLMPCModule(form, limits, **mpc_kw),
-                      *BrakeGuard.for_formulation(form, limits), formulation=form)
+    stages = mpc_stages(SRLMPCModule(form, limits, **mpc_kw),
+                        BrakeGuard.for_formulation(form, limits))
+    return Controller(name, params, *stages, formulation=form)
+
+
+def mpc_stages(mpc, guard: list) -> list:
+    """The MPC stage and its guard (a list of 0 or 1), as the controller runs them: wrapped in
+    :class:`~srl_mpc_tensordict.modules.latency.LatencyAdaptiveMPC` where the MPC's formulation
+    sets ``latency_max_steps``."""
+    steps = mpc.formulation.latency_max_steps
+    if not steps:
+        return [mpc, *guard]
+    from .latency import LatencyAdaptiveMPC
+
+    return [LatencyAdaptiveMPC(mpc, guard[0] if guard else None, max_steps=steps)]

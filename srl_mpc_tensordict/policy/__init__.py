@@ -132,10 +132,11 @@ def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: 
     """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC
     (→ its guard), carrying the formulation and the λ space (initial λ) its envs must use."""
     from ..modules.params import ParameterUpdate
-    from ..modules.registry import Controller
+    from ..modules.registry import Controller, mpc_stages
 
     return Controller("srl_mpc", DeterministicActor(policy.actor), ParameterUpdate(params),
-                      policy.mpc, *policy.guard, formulation=formulation, params=params)
+                      *mpc_stages(policy.mpc, policy.guard), formulation=formulation,
+                      params=params)
 
 
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,
