@@ -33,6 +33,8 @@ from pathlib import Path
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
 
+from srl_mpc_tensordict.seeds import resolve_seed  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_THRESHOLDS = ROOT / "ci" / "robustness_thresholds.yaml"
 KINDS = ("noise", "action_delay", "param_delay")
@@ -46,7 +48,8 @@ def parse_args(argv=None):
     p.add_argument("--checkpoint", default=None,
                    help="srl_mpc policy file (default: the shipped policy)")
     p.add_argument("--robots", type=int, default=15, help="robots N")
-    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--seed", type=resolve_seed, default=100,
+                   help="scenario seed or family name (paper = 100, test = 9000)")
     p.add_argument("--scenario", default="random_polygon")
     p.add_argument("--perturbations", nargs="+", default=list(KINDS), choices=KINDS)
     p.add_argument("--workers", type=int, default=2, help="worker processes (cells in parallel)")

@@ -117,6 +117,10 @@ class Formulation:
             from its last applied velocity: ``"keep"`` (hold it), ``"speed"`` (hold it or speed
             up by dv_max) or ``"increments"`` (any corner of its increment box); braking now is
             always included.
+        guard_noise_k: against other robots the guard keeps guard_margin_m + k·σ̂, σ̂ the
+            position noise each robot estimates online from what it senses (a sensed robot's
+            position against the step its sensed velocity predicts; ``BrakeGuard.noise_sigma``;
+            0 = off). Without sensing noise σ̂ = 0, so nothing changes.
         latency_max_steps: each robot estimates its own actuation latency, up to this many
             steps, from its applied velocity and its command history, and plans and guards from
             where its queued commands take it (``modules/latency.py``; 0 = off: the command is
@@ -162,6 +166,7 @@ class Formulation:
     guard_margin_m: float = 0.005
     guard_neighbor_model: str = "increments"
     latency_max_steps: int = LATENCY_MAX_STEPS
+    guard_noise_k: float = 0.0
     sensing_range_m: float | None = SENSING_RANGE_M
 
     def __post_init__(self):
@@ -188,6 +193,7 @@ class Formulation:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
         optional = ("static_d_safe_m", "static_d_safe_range_m")  # None = off
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
+                     "guard_noise_k",
                      "detour_margin_m", "detour_goal_shift_m", "detour_replan_m",
                      "guard_margin_m", *optional):
             value = getattr(self, name)
@@ -241,6 +247,7 @@ class Formulation:
             "guard_neighbor_model": "increments",
             # a no-op without latency (bit-identical rollouts), so the literal reading has it too
             "latency_max_steps": LATENCY_MAX_STEPS,
+            "guard_noise_k": 0.0,
             "sensing_range_m": SENSING_RANGE_M,
         }
         base.update(overrides)

@@ -7,8 +7,10 @@ import pytest
 import shapely
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
 
 from srl_mpc_tensordict import keys as K
+from srl_mpc_tensordict import make_env
 from srl_mpc_tensordict.config import Formulation, RobotLimits
 from srl_mpc_tensordict.envs.crowd_env import apply_command_limits
 from srl_mpc_tensordict.geometry.polygon import pad_polygons, random_polygon, to_world
@@ -370,3 +372,38 @@ def test_neighbour_models_that_cover_speeding_up_keep_an_accelerating_crowd_apar
     assert keep.min() == 0.0
     covered, _ = _drive(BrakeGuard(LIM, margin_m=0.02, neighbor_model=model), foot, state, goal)
     assert covered.min() >= 0.02 - 1e-9
+
+
+def test_noise_estimate_is_zero_without_noise_and_close_to_sigma_with_it():
+    """The guard's online σ̂ (``BrakeGuard.noise_sigma``): 0 for exact sensing (so a noise-aware
+    guard changes nothing), about σ for positions with N(0, σ²) noise per axis."""
+    from srl_mpc_tensordict.envs.perturbations import make_perturbation
+
+    exact = make_controller("manual_mpc", guard_noise_k=3.0)
+    plain = make_controller("manual_mpc")
+    runs = []
+    for ctrl in (exact, plain):
+        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=1000, **ctrl.env_kwargs())
+        td, acts = env.reset(), []
+        ctrl.reset()
+        for _ in range(30):
+            td = ctrl(td)
+            acts.append(td[K.ACTION].clone())
+            td = step_mdp(env.step(td))
+        runs.append(torch.stack(acts))
+    assert torch.equal(runs[0], runs[1])
+    guard = next(m for m in exact.modules() if isinstance(m, BrakeGuard))
+    assert float(guard._noise_var.max()) < 1e-8
+    # synthetic: robots drive straight at 1 m/s, observed with σ = 0.1 m
+    g = BrakeGuard(LIM, noise_k=3.0)
+    gen = torch.Generator().manual_seed(0)
+    s = torch.zeros(4, 10, 3, dtype=torch.float64)
+    vel = torch.zeros(4, 10, 2, dtype=torch.float64)
+    vel[..., 0] = 1.0
+    stopped = torch.zeros(4, 10, dtype=torch.bool)
+    for _ in range(200):
+        s = unicycle_step(s, vel, LIM.dt_s)
+        noisy = s.clone()
+        noisy[..., :2] += 0.1 * torch.randn(4, 10, 2, generator=gen, dtype=torch.float64)
+        sigma = g.noise_sigma(noisy, vel, stopped)
+    assert torch.allclose(sigma, torch.full_like(sigma, 0.1), atol=0.02), sigma

@@ -97,6 +97,9 @@ class BrakeGuard(TensorDictModuleBase):
             velocity (v, ω): ``"keep"`` (holds it), ``"speed"`` (holds it or speeds up by
             dv_max along its heading) or ``"increments"`` (any corner of its increment box,
             v ± dv_max × ω ± dω_max, and the centre); braking now is always one of them.
+        noise_k: against robots, keep ``margin_m + noise_k · σ̂`` at the instants, σ̂ the
+            position noise each robot estimates online from what it senses (``noise_sigma``;
+            0 = off, exact sensing assumed).
     """
 
     @classmethod
@@ -107,11 +110,12 @@ class BrakeGuard(TensorDictModuleBase):
             return []
         return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m,
                     sensing_range_m=formulation.sensing_range_m,
-                    neighbor_model=formulation.guard_neighbor_model)]
+                    neighbor_model=formulation.guard_neighbor_model,
+                    noise_k=formulation.guard_noise_k)]
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
-                 tol_m: float = 1e-3, neighbor_model: str = "increments"):
+                 tol_m: float = 1e-3, neighbor_model: str = "increments", noise_k: float = 0.0):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
@@ -137,6 +141,41 @@ class BrakeGuard(TensorDictModuleBase):
         # the last moving step is the one before v reaches 0 (8 steps with the default limits).
         self.n_steps = max(math.ceil(max(lim.v_max_mps, -lim.v_min_mps) / lim.dv_max_mps),
                            math.ceil(lim.w_max_radps / lim.dw_max_radps))
+        if not noise_k >= 0:
+            raise ValueError(f"BrakeGuard: noise_k={noise_k} must be >= 0 (0 = off)")
+        self.noise_k = float(noise_k)
+        self.reset()
+
+    def reset(self):
+        """Forget the sensed states of the last call (a new episode)."""
+        self._prev_state: torch.Tensor | None = None
+        self._noise_var: torch.Tensor | None = None
+
+    def noise_sigma(self, state: torch.Tensor, vel: torch.Tensor,
+                    stopped: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` each world row's estimate of the position noise σ [m] of what it senses.
+
+        A sensed robot's position now should be its last sensed position moved by one Euler
+        step with its sensed (applied) velocity; what is left is the sensing error of the two
+        observations, whose mean square is 4σ² for independent 2-D noise. The estimate is an
+        exponential average (weight 0.1 per step) of that over the row's robots; a robot that
+        stopped since the last call (its velocity reads 0 after its last step), and jumps over
+        1 m (a respawn), are left out, and estimates below 1e-4 m (float rounding) are 0."""
+        b = state.shape[0]
+        if self._prev_state is None or self._prev_state.shape != state.shape:
+            self._prev_state, self._noise_var = state.clone(), torch.zeros(b, dtype=state.dtype)
+            self._prev_stopped = stopped.clone()
+            return torch.zeros(b, dtype=state.dtype)
+        prev = self._prev_state
+        pred = _unicycle(prev, vel, self.limits.dt_s)[..., :2]
+        r2 = (state[..., :2] - pred).square().sum(-1)  # (B, N)
+        ok = (r2 < 1.0) & ~(stopped & ~self._prev_stopped)
+        self._prev_stopped = stopped.clone()
+        sample = (r2 * ok).sum(-1) / ok.sum(-1).clamp_min(1) / 4.0
+        self._noise_var = 0.9 * self._noise_var + 0.1 * sample
+        self._prev_state = state.clone()
+        sigma = self._noise_var.sqrt()
+        return torch.where(sigma < 1e-4, torch.zeros_like(sigma), sigma)
 
     # ------------------------------------------------------------------ prediction
     def _rollout(self, s0, controls, goal, stopped) -> torch.Tensor:
@@ -227,7 +266,10 @@ class BrakeGuard(TensorDictModuleBase):
         hyps = [self._rollout(state, u, None, stopped)[:, :, lead:lead + self.n_steps + 1]
                 for u in plans]
         seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
-        unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen)
+        margin = torch.full((b,), self.margin_m, dtype=torch.float64)
+        if self.noise_k > 0:
+            margin = margin + self.noise_k * self.noise_sigma(state, vel, stopped)
+        unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen, margin)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
         unsafe = unsafe.to(action.device)
@@ -252,18 +294,18 @@ class BrakeGuard(TensorDictModuleBase):
             td.set(K.PLAN_STATES, torch.where(m, bs.to(plan_s.dtype), plan_s))
 
     # ------------------------------------------------------------------ geometry
-    def _unsafe(self, td, foot, ego, hyps, active, seen) -> torch.Tensor:
+    def _unsafe(self, td, foot, ego, hyps, active, seen, margin) -> torch.Tensor:
         """(B, N) bool: A_i (``ego`` (B, N, L+1, 3)) comes within the margin of a sensed robot's
         hypothesis (``hyps``: (B, N, L+1, 3) each) at an instant k = 1..L, touches one between
         two instants, or does either with an obstacle part."""
         b, n = ego.shape[:2]
-        m = self.margin_m
+        m = float(margin.max())  # the broad phase uses the largest row margin
         r = foot.norm(dim=-1).amax(-1)  # (B, N) bounding disc about the reference point
         unsafe = torch.zeros(b, n, dtype=torch.bool)
         e0, e1 = ego[:, :, :-1, :2], ego[:, :, 1:, :2]  # (B, N, L, 2) each step's chord
         mask = active[:, :, None, None] & seen[..., None]
         mask &= ~torch.eye(n, dtype=torch.bool)[None, :, :, None]
-        body_a, body_b, a0, a1, c0, c1, rows = [], [], [], [], [], [], []
+        body_a, body_b, a0, a1, c0, c1, rows, thr = [], [], [], [], [], [], [], []
         for tr in hyps:
             near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
                                     tr[:, None, :, :-1, :2], tr[:, None, :, 1:, :2],
@@ -276,6 +318,7 @@ class BrakeGuard(TensorDictModuleBase):
             c0.append(tr[bi, j, k])
             c1.append(tr[bi, j, k + 1])
             rows.append(bi * n + i)
+            thr.append(margin[bi])
         obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
             ov = obstacles.detach().cpu().to(torch.float64)  # (B, M, W, 2)
@@ -294,6 +337,7 @@ class BrakeGuard(TensorDictModuleBase):
             c0.append(zero)
             c1.append(zero)
             rows.append(bi * n + i)
+            thr.append(torch.full((len(bi),), self.margin_m, dtype=torch.float64))  # exact map
         flat = torch.cat(rows)
         if not len(flat):
             return unsafe
@@ -306,7 +350,7 @@ class BrakeGuard(TensorDictModuleBase):
         wb = to_world(bb, c1).numpy()
         dist = torch.as_tensor(shapely.distance(shapely.polygons(np.ascontiguousarray(wa)),
                                                 shapely.polygons(np.ascontiguousarray(wb))))
-        bad = dist <= m
+        bad = dist <= torch.cat(thr)
         # ... and no contact in between (the entries that keep the margin at the end).
         rest = (~bad).nonzero()[:, 0]
         if len(rest):
