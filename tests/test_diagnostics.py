@@ -38,3 +38,19 @@ def test_causes_of_successes_and_collisions():
              "speed_sq_sum": 0.0} for o, c in (("timeout", "mutual_stall"), ("success", "success"))]
     s = summarize(recs, "x", "random_polygon", 2, 100, [])
     assert s["cause_mutual_stall"] == 50.0 and s["cause_stuck_in_open"] == 0.0
+
+
+def test_tables_state_the_protocol_and_put_families_side_by_side():
+    from srl_mpc_tensordict.evaluation.tables import (protocol_line, results_markdown,
+                                                      side_by_side_markdown)
+
+    row = {"controller": "srl_mpc", "robots": 25, "episodes": 100, "seed": 9000,
+           "scenario": "random_polygon", "success": 91.0, "collision": 0.0, "timeout": 9.0,
+           "time_mean": 1.0, "time_std": 0.0, "speed_mean": 0.8, "speed_std": 0.1,
+           "path_mean": 5.0, "path_std": 1.0}
+    line = protocol_line()
+    assert "continuous" in line and "sensing range 3 m" in line and "commit" in line
+    md = results_markdown([row])
+    assert "seed 9000 (test family)" in md and line in md
+    table = side_by_side_markdown({"seed 100": [dict(row, success=99.0)], "test": [row]})
+    assert "| srl_mpc | 25 | 99 / 0 / 9 | 91 / 0 / 9 | 92 / 6 / 2 |" in table

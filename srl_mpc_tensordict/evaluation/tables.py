@@ -132,6 +132,24 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
     return "\n".join(lines) + "\n"
 
 
+def side_by_side_markdown(tables: dict[str, list[dict]], paper: bool = True) -> str:
+    """One S / C / T % table with a column per (label, N): e.g. seed 100 beside the test family,
+    or a table before a change beside the one after. ``tables``: label -> summary rows."""
+    ns = sorted({r["robots"] for rows in tables.values() for r in rows})
+    ctrls = list(dict.fromkeys(r["controller"] for rows in tables.values() for r in rows))
+    by = {(lab, r["controller"], r["robots"]): r for lab, rows in tables.items() for r in rows}
+    head = ["controller", "N"] + list(tables) + (["paper"] if paper else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for c in ctrls:
+        for n in ns:
+            cells = [_sct(by[(lab, c, n)]) if (lab, c, n) in by else "—" for lab in tables]
+            if paper:
+                ref = PAPER.get((c, n))
+                cells.append(" / ".join(map(str, ref)) if ref else "—")
+            lines.append(f"| {c} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def robustness_markdown(rows: list[dict], command: str | None = None) -> str:
     """Paper Table robustness_results layout: a table per perturbation, a column per level
     (σ [m] or K [steps]), a row per controller; cells "success (paper) / C collision" in %."""
