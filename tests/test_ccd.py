@@ -132,3 +132,36 @@ def test_env_records_a_collision_between_control_instants():
         x = base._state[0, :, 0]
         assert float(x[1] - x[0]) < 0
     assert seen == {False: False, True: True}
+
+
+# Seed 100, manual_mpc, N = 25, episode 1, steps 68 -> 69, robots 13 and 15, under the end-of-step
+# check and the shared-command guard (commit 8c77807): 0.013 and 0.034 m apart at the two
+# instants, in contact in between (the end-of-step check recorded nothing).
+REAL_FOOT_13 = np.array([[-0.10155133639369293, -0.16269033523641727],
+ [ 0.07873642363023567, -0.17487536903921855],
+ [ 0.18898300322337058, -0.0326533856645574 ],
+ [ 0.14600734439221696,  0.12434900275521057],
+ [-0.00285206805809945,  0.19176205258203402],
+ [-0.0782480950185453 ,  0.17509441661187122],
+ [-0.18124085657497874,  0.06271021456390335],
+ [-0.1910042176916757 , -0.01726869788587947]])
+REAL_FOOT_15 = np.array([[-0.3853945661818923 ,  0.10008745168141425],
+ [-0.37509027418109936, -0.1336179473025838 ],
+ [-0.2755408288771138 , -0.28744342269100787],
+ [-0.04650346344169441, -0.39545403969935033],
+ [ 0.19002655107902783, -0.3499091017844749 ],
+ [ 0.3638933716445711 ,  0.1616418377146041 ],
+ [-0.04083248799714497,  0.3960797616018412 ]])
+REAL_POSES = np.array([[[ 6.177542353416514 ,  4.244418072841761 ,  2.5543963002882686],
+  [ 5.605718523557488 ,  4.118798036144526 , -1.3397052245138354]],
+
+ [[ 6.177542353416514 ,  4.244418072841761 ,  2.5543963002882686],
+  [ 5.624568897259366 ,  4.03868410425269  , -1.4897052245138354]]])  # (instant, robot 13/15, x y θ)
+
+
+def test_a_real_unrecorded_contact_between_two_steps():
+    (a0, b0), (a1, b1) = REAL_POSES
+    assert _world(REAL_FOOT_13, a0).distance(_world(REAL_FOOT_15, b0)) > 0.01
+    assert _world(REAL_FOOT_13, a1).distance(_world(REAL_FOOT_15, b1)) > 0.03
+    assert oracle_min_distance(REAL_FOOT_13, a0, a1, REAL_FOOT_15, b0, b1) == 0.0
+    assert _check([(REAL_FOOT_13, a0, a1, REAL_FOOT_15, b0, b1)]).all()
