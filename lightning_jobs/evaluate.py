@@ -153,9 +153,11 @@ def main(argv=None):
         raise SystemExit(f"evaluate.py: --label={args.label!r} needs --w-p, --w-u or --d-safe")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
-    from srl_mpc_tensordict.evaluation.tables import read_csv, results_markdown, write_csv
+    from srl_mpc_tensordict.evaluation.tables import (current_commit, read_csv, results_markdown,
+                                                      write_csv)
     from srl_mpc_tensordict.tracking import start_run
 
+    commit = current_commit()  # the code that runs, not the one checked out when it ends
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     command = "python lightning_jobs/evaluate.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
@@ -213,7 +215,7 @@ def main(argv=None):
             write_csv(rows + pending, out / "results.csv", extra=extra)
         if pool is not None:
             pool.shutdown()
-        (out / "results.md").write_text(results_markdown(rows, "Evaluation", command)
+        (out / "results.md").write_text(results_markdown(rows, "Evaluation", command, commit)
                                          + f"\nWall time: {time.time() - t_start:.0f} s\n")
         outcome_bars(rows, out / "outcomes.png")
         success_vs_n(rows, out / "success_vs_n.png")

@@ -233,7 +233,7 @@ def check_rows(rows: list[dict], thresholds: dict, episodes: int) -> list[str]:
 
 def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args) -> list[Path]:
     from srl_mpc_tensordict.evaluation.plots import success_vs_level
-    from srl_mpc_tensordict.evaluation.tables import robustness_markdown, write_csv
+    from srl_mpc_tensordict.evaluation.tables import protocol_line, robustness_markdown, write_csv
 
     files = [write_csv(rows, out / "robustness.csv", extra=("perturbation", "level", "wall_s"))]
     md = robustness_markdown(rows, command)
@@ -242,7 +242,8 @@ def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args
            f"episodes per cell, seed {args.seed}"
            + (f", max_steps {args.max_steps} (smoke run)" if args.max_steps else "")
            + f". Wall time {wall_s:.0f} s with {args.workers} worker(s) × {args.threads} thread(s); "
-           f"{sum(per_cell) / max(len(per_cell), 1):.1f} s per cell on average.\n")
+           f"{sum(per_cell) / max(len(per_cell), 1):.1f} s per cell on average.\n"
+           f"\n{protocol_line(getattr(args, 'commit', None))}\n")
     (out / "robustness.md").write_text(md)
     files.append(out / "robustness.md")
     if rows:
@@ -256,7 +257,10 @@ def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args
 def main(argv=None) -> int:
     args = parse_args(argv)
     _set_threads(args.threads)
+    from srl_mpc_tensordict.evaluation.tables import current_commit
     from srl_mpc_tensordict.modules.registry import make_controller
+
+    args.commit = current_commit()  # the code that runs, not the one checked out when it ends
 
     argv = sys.argv[1:] if argv is None else argv
     command = "python lightning_jobs/robustness.py " + " ".join(shlex.quote(a) for a in argv)

@@ -61,20 +61,26 @@ def _sct(r) -> str:
     return f"{r['success']:.0f} / {r['collision']:.0f} / {r['timeout']:.0f}"
 
 
-def protocol_line() -> str:
-    """The evaluation protocol every table states (SPEC §9): collision check, sensing range,
-    and the commit of the code."""
+def current_commit() -> str:
+    """The code's git commit (``git describe --always --dirty``), or ``"unknown"`` outside git."""
     import subprocess
 
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"],
+                              capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def protocol_line(commit: str | None = None) -> str:
+    """The evaluation protocol every table states (SPEC §9): collision check, sensing range,
+    and the commit of the code that ran (``commit``; default: the current one)."""
     from ..config import SENSING_RANGE_M
     from ..envs.scenarios import WorldConfig
 
     w = WorldConfig()
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = commit or current_commit()
     ccd = (f"continuous over each step (tolerance {w.ccd_tolerance_m * 1e3:g} mm)"
            if w.continuous_collisions else "at the end of each step only")
     return (f"Protocol: collisions {ccd}; decentralised information, sensing range "
@@ -82,7 +88,8 @@ def protocol_line() -> str:
             f"name); code at commit {commit}.")
 
 
-def results_markdown(rows: list[dict], title: str = "Results", command: str | None = None) -> str:
+def results_markdown(rows: list[dict], title: str = "Results", command: str | None = None,
+                     commit: str | None = None) -> str:
     """Paper layout: one row per controller, one column per N (S / C / T %), paper beside ours,
     followed by the navigation metrics table."""
     ns = sorted({r["robots"] for r in rows})
@@ -97,7 +104,7 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
     seed = rows[0]["seed"]
     lines += [f"Success / collision / timeout % ({', '.join(map(str, eps))} episodes per cell, "
               f"seed {seed} ({family_of(int(seed))} family), scenario {rows[0]['scenario']}); "
-              "paper in brackets.", "", protocol_line(), ""]
+              "paper in brackets.", "", protocol_line(commit), ""]
     lines.append("| controller | " + " | ".join(f"N = {n}" for n in ns) + " |")
     lines.append("| --- |" + " --- |" * len(ns))
     for c in ctrls:
