@@ -2,7 +2,7 @@
 """Evaluate controllers over a density sweep and write results.csv / results.md / plots / GIFs.
 
     python lightning_jobs/evaluate.py --controllers manual_mpc rule_mpc dist_mpc \
-        --scenario random_polygon --robots 15 20 25 --episodes 100 --seed 100 --out results/ablation
+        --scenario random_polygon --robots 10 15 20 25 --episodes 100 --seed test --out results/main/test_9000
 
 Every cell is logged to MLflow (default ``sqlite:///mlflow.db`` in the working directory,
 ``MLFLOW_TRACKING_URI`` or ``--tracking-uri`` override it).
