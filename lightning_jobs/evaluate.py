@@ -10,15 +10,9 @@ Every cell is logged to MLflow (default ``sqlite:///mlflow.db`` in the working d
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path as _Path
-
-# This folder holds a job named profile.py; keep it from shadowing the stdlib `profile` module
-# (cProfile imports it) when a job here runs as a script.
-sys.path[:] = [p for p in sys.path if _Path(p or ".").resolve() != _Path(__file__).resolve().parent]
-
 import argparse
 import shlex
+import sys
 import time
 from pathlib import Path
 

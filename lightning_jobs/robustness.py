@@ -28,12 +28,7 @@ import time
 import traceback
 from pathlib import Path
 
-# Run as a script, this folder is sys.path[0]; its profile.py would then shadow the standard
-# library's profile module (which torch imports).
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
-
-from srl_mpc_tensordict.seeds import resolve_seed  # noqa: E402
+from srl_mpc_tensordict.seeds import resolve_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_THRESHOLDS = ROOT / "ci" / "robustness_thresholds.yaml"

@@ -31,10 +31,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-# lightning_jobs/profile.py would shadow the standard library's ``profile`` (imported by torch).
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
-
 METRICS = ("success", "collision", "timeout", "speed_mean", "time_mean", "path_mean",
            "arrived_pct", "stuck_robots", "ctrl_ms_mean")
 

@@ -15,13 +15,6 @@ validated policy), ``artifacts/`` (GIF, reactive-pair plot).
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path as _Path
-
-# This folder holds a job named profile.py; keep it from shadowing the stdlib `profile` module
-# (cProfile imports it) when a job here runs as a script.
-sys.path[:] = [p for p in sys.path if _Path(p or ".").resolve() != _Path(__file__).resolve().parent]
-
 import argparse
 import json
 import os

@@ -226,7 +226,7 @@ def test_goal_shift_must_stay_inside_the_arrival_radius():
         ParkedDetour(1, 1, goal_shift_m=-0.1)
 
 
-def test_training_config_sets_the_detour_and_old_policy_files_keep_it_off(tmp_path):
+def test_training_config_sets_the_detour_and_old_policy_files_keep_it_off(tmp_path, repo_root):
     import argparse
 
     from srl_mpc_tensordict import make_controller
@@ -244,9 +244,7 @@ def test_training_config_sets_the_detour_and_old_policy_files_keep_it_off(tmp_pa
     with pytest.raises((SystemExit, argparse.ArgumentTypeError)):
         build_parser().parse_args(["--detour", "maybe"])
     # A policy file written before the field existed was trained without it.
-    from pathlib import Path
-
-    stage1_file = Path(__file__).resolve().parents[1] / "results/srl_mpc/stage1/policy.pt"
+    stage1_file = repo_root / "results/srl_mpc/stage1/policy.pt"
     stage1 = make_controller("srl_mpc", checkpoint=str(stage1_file))
     assert "detour" not in stage1.checkpoint["formulation"]
     assert stage1.formulation.detour is False

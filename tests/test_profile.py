@@ -1,5 +1,6 @@
-"""lightning_jobs/profile.py on a tiny config: one row per controller (and MPC backend), finite
-positive times, CSV and markdown written. No timing thresholds: the figures depend on the machine."""
+"""lightning_jobs/profile_controllers.py on a tiny config: one row per controller (and MPC
+backend), finite positive times, CSV and markdown written. No timing thresholds: the figures
+depend on the machine."""
 
 import csv
 import importlib.util
@@ -10,7 +11,7 @@ import pytest
 
 pytest.importorskip("pyrvo")
 
-JOB = Path(__file__).resolve().parents[1] / "lightning_jobs" / "profile.py"
+JOB = Path(__file__).resolve().parents[1] / "lightning_jobs" / "profile_controllers.py"
 CONTROLLERS = ["manual_mpc", "srl_mpc", "orca", "avocado", "vo_polytope"]
 
 

@@ -5,7 +5,6 @@ import csv
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
@@ -14,8 +13,6 @@ from lightning_jobs.robustness import check_rows, load_thresholds, main
 from srl_mpc_tensordict.envs.perturbations import SWEEP_LEVELS
 from srl_mpc_tensordict.evaluation.tables import PAPER_ROBUST
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "ci" / "run_robustness.sh"
 SMOKE = ["--controller", "manual_mpc", "--robots", "3", "--max-steps", "12", "--num-envs", "2"]
 
 
@@ -24,13 +21,13 @@ def _env(tmp_path):
             "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
 
 
-def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path):
-    out = tmp_path / "rob"
+def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path, repo_root):
+    script, out = repo_root / "ci" / "run_robustness.sh", tmp_path / "rob"
     # A threshold no smoke run can meet (all episodes time out at 12 steps): --check must fail.
     strict = tmp_path / "strict.yaml"
     strict.write_text(yaml.safe_dump({"reference_episodes": 100, "controllers": {
         "manual_mpc": {"noise": {0.0: {"paper": 101, "tolerance": 0}}}}}))
-    proc = subprocess.run([str(SCRIPT), "2", str(out), *SMOKE, "--check", "--thresholds",
+    proc = subprocess.run([str(script), "2", str(out), *SMOKE, "--check", "--thresholds",
                            str(strict)], cwd=tmp_path, env=_env(tmp_path), capture_output=True,
                           text=True, timeout=300, check=False)
     assert proc.returncode == 3, proc.stdout + proc.stderr
@@ -61,9 +58,9 @@ def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path):
     assert {"robustness.csv", "robustness.md", "success_vs_level.png"} <= artifacts
 
 
-def test_srl_mpc_without_checkpoint_says_so(tmp_path):
-    missing = tmp_path / "no_such_policy.pt"
-    proc = subprocess.run([str(SCRIPT), "1", str(tmp_path / "o"), "--no-mlflow", "--checkpoint",
+def test_srl_mpc_without_checkpoint_says_so(tmp_path, repo_root):
+    script, missing = repo_root / "ci" / "run_robustness.sh", tmp_path / "no_such_policy.pt"
+    proc = subprocess.run([str(script), "1", str(tmp_path / "o"), "--no-mlflow", "--checkpoint",
                            str(missing)], cwd=tmp_path,
                           env=_env(tmp_path), capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 2
@@ -81,15 +78,15 @@ def test_cell_failure_exits_nonzero(tmp_path, capsys):
     assert "cells failed to run" in err and "controller='orca' has none" in err
 
 
-def test_committed_thresholds_cover_the_paper_sweep():
-    th = load_thresholds(ROOT / "ci" / "robustness_thresholds.yaml", "srl_mpc")
+def test_committed_thresholds_cover_the_paper_sweep(repo_root):
+    th = load_thresholds(repo_root / "ci" / "robustness_thresholds.yaml", "srl_mpc")
     assert th["reference_episodes"] == 100
     assert set(th["cells"]) == {(k, float(lv)) for k, lv in PAPER_ROBUST}
     for (kind, level), (paper, tol) in th["cells"].items():
         ref = PAPER_ROBUST[(kind, level if kind == "noise" else int(level))]
         assert paper == ref and 0 <= tol <= paper
     with pytest.raises(ValueError, match="no entry for controller='orca'"):
-        load_thresholds(ROOT / "ci" / "robustness_thresholds.yaml", "orca")
+        load_thresholds(repo_root / "ci" / "robustness_thresholds.yaml", "orca")
 
 
 def test_check_rows_floor_and_widening():

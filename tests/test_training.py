@@ -42,6 +42,10 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+# Slow (about 40 s on 2 cores: a real training run, a SIGKILL, then a resumed run). The fast
+# suite keeps the job's own checks (test_resume_without_checkpoint_is_a_clear_error,
+# test_bad_config_is_rejected); `make test-slow` runs this one.
+@pytest.mark.slow
 def test_sigkill_then_resume_continues_the_same_mlflow_run(tmp_path):
     proc, uri = _train(tmp_path)
     ckpts = tmp_path / "out" / "checkpoints"

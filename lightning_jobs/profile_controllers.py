@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Per-robot per-step controller time, the paper's Table compute_cost, split from the env's GSF work.
 
-    python lightning_jobs/profile.py --controllers manual_mpc srl_mpc orca avocado vo_polytope \
+    python lightning_jobs/profile_controllers.py \
+        --controllers manual_mpc srl_mpc orca avocado vo_polytope \
         --robots 10 15 20 25 --num-envs 1 16 --solvers scs clarabel moreau daqp --out outputs/profile
 
 For every controller (and, for the MPC controllers, every ``--solvers`` backend: a cvxpylayers
@@ -28,34 +29,6 @@ machine and its load: the markdown records the CPU count, thread settings and lo
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-_HERE = Path(__file__).resolve().parent
-
-
-def _without_here(paths: list[str]) -> list[str]:
-    return [p for p in paths if Path(p or ".").resolve() != _HERE]
-
-
-if __name__ == "profile":
-    # Another script with this folder on sys.path imported us as the standard library's
-    # ``profile`` (torch does, through cProfile): hand it the real module instead.
-    import importlib
-
-    _saved = sys.path[:]
-    sys.path[:] = _without_here(sys.path)
-    del sys.modules["profile"]
-    try:
-        _stdlib = importlib.import_module("profile")
-    finally:
-        sys.path[:] = _saved
-    # The import statement returns what sys.modules holds once this file has run.
-    sys.modules["profile"] = _stdlib
-else:
-    # Run as a script, this folder comes first on sys.path and would shadow ``profile`` likewise.
-    sys.path[:] = _without_here(sys.path)
-
 import argparse
 import contextlib
 import csv
@@ -64,7 +37,9 @@ import os
 import platform
 import shlex
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -287,7 +262,7 @@ def main(argv=None):
     from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
     from srl_mpc_tensordict.tracking import start_run
 
-    command = "python lightning_jobs/profile.py " + " ".join(
+    command = "python lightning_jobs/profile_controllers.py " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
