@@ -35,7 +35,6 @@ from torchrl.envs import Transform
 
 from .. import keys as K
 from ..geometry.gsf import GSF, compute_gsf
-from .crowd_env import apply_command_limits
 
 PERTURBATIONS = ("noise", "action_delay", "param_delay")
 # Paper sweep levels (SPEC §7): σ [m] for noise, K [steps] for the delays.
@@ -365,29 +364,14 @@ class DelayCompensatedMPC(_DelayedMPCStage):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.steps == 0:
             return self.mpc(tensordict)
-        from ..modules.mpc import unicycle_step
+        from ..modules.latency import plan_from_queue
 
-        state, vel = tensordict.get(K.STATE), tensordict.get(K.VELOCITY)
+        vel = tensordict.get(K.VELOCITY)
         if self._queue is None or self._queue.shape[1:] != vel.shape:
             self._queue = torch.zeros(self.steps, *vel.shape, dtype=vel.dtype, device=vel.device)
-        active = tensordict.get(K.ACTIVE, None)
-        active = torch.ones_like(vel[..., 0], dtype=torch.bool) if active is None else active[..., 0]
-        s, u = state, vel
-        for queued in self._queue:  # oldest first, as the env applies them
-            u = apply_command_limits(queued, u, active, self.limits)
-            s = unicycle_step(s, u, self.limits.dt_s)
-        # Each robot's MPC reads only its own rows of state and velocity: its own prediction.
-        tensordict.set(K.STATE, s)
-        tensordict.set(K.VELOCITY, u)
         guarded = isinstance(self.mpc, _GuardedMPC)
-        tensordict = (self.mpc.module[0] if guarded else self.mpc)(tensordict)
-        tensordict.set(K.STATE, state)
-        tensordict.set(K.VELOCITY, vel)
-        if guarded:
-            # The guard sees the others as sensed now (pose, last applied velocity), never their
-            # queued commands; each robot's own prediction is its ego state K steps ahead.
-            tensordict = self.mpc.module[1].guard(tensordict, ego_state=s, ego_velocity=u,
-                                                  lead_steps=self.steps)
+        mpc, guard = (self.mpc.module[0], self.mpc.module[1]) if guarded else (self.mpc, None)
+        tensordict, s = plan_from_queue(mpc, guard, tensordict, self._queue, self.limits)
         self.last_prediction = s.detach()
         action = tensordict.get(K.ACTION)
         self._queue = torch.cat([self._queue[1:], action.detach().to(vel.dtype)[None]])

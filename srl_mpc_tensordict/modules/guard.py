@@ -149,6 +149,7 @@ class BrakeGuard(TensorDictModuleBase):
     def reset(self):
         """Forget the sensed states of the last call (a new episode)."""
         self._prev_state: torch.Tensor | None = None
+        self._prev_stopped: torch.Tensor | None = None
         self._noise_var: torch.Tensor | None = None
 
     def noise_sigma(self, state: torch.Tensor, vel: torch.Tensor,

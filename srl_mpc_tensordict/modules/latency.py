@@ -119,31 +119,14 @@ class LatencyAdaptiveMPC(TensorDictSequential):
 
     def _grouped(self, tensordict, state, vel, est):
         """Run the stages once per distinct estimate and keep each robot's own rows."""
-        from ..envs.crowd_env import apply_command_limits
-        from .mpc import unicycle_step
-
         result = None
-        active = tensordict.get(K.ACTIVE, None)
-        active = torch.ones_like(vel[..., 0], dtype=torch.bool) if active is None else active[..., 0]
         for d in est.unique().tolist():
             td = tensordict.clone()
             if d == 0:
                 td = super().forward(td)
             else:
-                s, u = state, vel
-                for queued in self._issued[-d:]:  # oldest first, as the env applies them
-                    u = apply_command_limits(queued.to(vel), u, active, self.limits)
-                    s = unicycle_step(s, u, self.limits.dt_s)
-                td.set(K.STATE, s)
-                td.set(K.VELOCITY, u)
-                td = self.mpc(td)
-                td.set(K.STATE, state)
-                td.set(K.VELOCITY, vel)
-                guard = self.guard_stage
-                if hasattr(guard, "guard"):
-                    td = guard.guard(td, ego_state=s, ego_velocity=u, lead_steps=d)
-                elif guard is not None:  # a wrapped guard (e.g. perception noise): as it is
-                    td = guard(td)
+                td, _ = plan_from_queue(self.mpc, self.guard_stage, td, self._issued[-d:],
+                                        self.limits)
             rows = (est == d).to(state.device)
             if result is None:
                 result = td
@@ -160,4 +143,34 @@ class LatencyAdaptiveMPC(TensorDictSequential):
         return result
 
 
-__all__ = ["LATENCY", "LatencyAdaptiveMPC"]
+def plan_from_queue(mpc, guard, tensordict: TensorDictBase, queue: torch.Tensor,
+                    limits: RobotLimits) -> tuple[TensorDictBase, torch.Tensor]:
+    """Run ``mpc`` (and ``guard``) for robots whose own queued commands ``queue`` (K, B, N, 2),
+    oldest first, act before the new one: the MPC plans from where the queue takes each robot
+    (the env's clamps and unicycle step), the guard checks the command from there against the
+    other robots as sensed now, advanced K steps (``BrakeGuard.guard(..., lead_steps=K)``).
+    The tensordict keeps its own state and velocity. Returns (tensordict, predicted states)."""
+    from ..envs.crowd_env import apply_command_limits
+    from .mpc import unicycle_step
+
+    state, vel = tensordict.get(K.STATE), tensordict.get(K.VELOCITY)
+    active = tensordict.get(K.ACTIVE, None)
+    active = torch.ones_like(vel[..., 0], dtype=torch.bool) if active is None else active[..., 0]
+    s, u = state, vel
+    for queued in queue:  # oldest first, as the env applies them
+        u = apply_command_limits(queued.to(vel), u, active, limits)
+        s = unicycle_step(s, u, limits.dt_s)
+    # Each robot's MPC reads only its own rows of state and velocity: its own prediction.
+    tensordict.set(K.STATE, s)
+    tensordict.set(K.VELOCITY, u)
+    tensordict = mpc(tensordict)
+    tensordict.set(K.STATE, state)
+    tensordict.set(K.VELOCITY, vel)
+    if hasattr(guard, "guard"):
+        tensordict = guard.guard(tensordict, ego_state=s, ego_velocity=u, lead_steps=len(queue))
+    elif guard is not None:  # a wrapped guard (e.g. perception noise) runs as it is
+        tensordict = guard(tensordict)
+    return tensordict, s
+
+
+__all__ = ["LATENCY", "LatencyAdaptiveMPC", "plan_from_queue"]
