@@ -67,15 +67,10 @@ def main(argv=None):
 
     from srl_mpc_tensordict.evaluation.tables import results_markdown
     from srl_mpc_tensordict.policy import save_policy_checkpoint
-    from srl_mpc_tensordict.render import save_gif
     from srl_mpc_tensordict.tracking import artifact_root, get_experiment_id, tracking_uri
-    from srl_mpc_tensordict.training.artifacts import (
-        deploy_controller,
-        plot_reactive_pair,
-        reactive_pair_trace,
-        validate,
-    )
+    from srl_mpc_tensordict.training.artifacts import validate
     from srl_mpc_tensordict.training.ppo import PPOModule
+    from srl_mpc_tensordict.training.stopping import GracefulStop
 
     (out / "artifacts").mkdir(parents=True, exist_ok=True)
     pl.seed_everything(cfg.seed, workers=True, verbose=False)
@@ -89,7 +84,7 @@ def main(argv=None):
         run_id = state.get("mlflow_run_id")
         print(f"resuming from {ckpt_path} (frames {state.get('frames_done', 0):,}, "
               f"MLflow run {run_id})")
-    logger = MLFlowLogger(experiment_name=cfg.experiment, run_name=cfg.run_name or "ppo",
+    logger = MLFlowLogger(experiment_name=cfg.experiment, run_name=cfg.run_name or default_run_name(cfg),
                           tracking_uri=uri, artifact_location=artifact_root(uri), run_id=run_id,
                           log_model=False)
     module.mlflow_run_id = logger.run_id
@@ -127,10 +122,11 @@ def main(argv=None):
               f"(N={cfg.val_robots}, {cfg.val_episodes} episodes, seed {cfg.val_seed})")
         # Every validated policy is kept (≈ 55 kB each), so candidates can be re-evaluated later
         # on more episodes instead of trusting one noisy validation.
-        export(out / "validated" / f"policy_batch{mod.batches_done:06d}.pt")
+        validated = export(out / "validated" / f"policy_batch{mod.batches_done:06d}.pt")
+        client.log_artifact(rid, str(validated), "policy/validated")
         if s["success"] >= mod.best_val_success:
             mod.best_val_success = float(s["success"])
-            export(out / "best_policy.pt")
+            client.log_artifact(rid, str(export(out / "best_policy.pt")), "policy")
         return res
 
     module.val_callback = on_validate
@@ -144,16 +140,52 @@ def main(argv=None):
         enable_progress_bar=False, enable_model_summary=False, log_every_n_steps=1,
         num_sanity_val_steps=0, limit_val_batches=0,
     )
+    # SIGTERM / SIGINT belong to GracefulStop (finish the batch, checkpoint, upload, KILLED).
+    # Lightning's own SIGTERM handler would raise SIGTERMException at the end of the batch
+    # instead, skipping all of that; Lightning has no public switch for it, hence the override.
+    trainer._signal_connector.register_signal_handlers = lambda: None
     print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
           f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
           f"{cfg.steps_per_batch} steps"
           f"{f' × {cfg.workers} workers' if cfg.collector == 'multisync' else ''}); "
           f"MLflow {uri} run {rid}")
-    trainer.fit(module, ckpt_path=str(ckpt_path) if ckpt_path else None)
-    trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
+    with GracefulStop() as stop:
+        module.stop = stop
+        try:
+            trainer.fit(module, ckpt_path=str(ckpt_path) if ckpt_path else None)
+        except SystemExit:  # Lightning's exit on a second signal (a KeyboardInterrupt in fit)
+            if stop.requested:
+                client.set_terminated(rid, status="KILLED")
+            raise
+        trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
+        stopped = module.stopped_by or stop.requested
+        if stopped:
+            print(f"{stopped}: stopped after {module.batches_done} batches "
+                  f"({module.frames_done:,} frames); checkpoint {out / 'checkpoints' / 'last.ckpt'}"
+                  f"; continue with --resume", file=sys.stderr)
 
-    # Final validation (with a recorded episode for the GIF), exports and artifacts.
-    res = on_validate(module, record=True) if cfg.val_every else None
+        # Final validation (with a recorded episode for the GIF; skipped on a stop request),
+        # exports and artifacts.
+        res = on_validate(module, record=True) if cfg.val_every and not stopped else None
+        _finish(args, cfg, out, module, client, rid, res, export, last_val, stopped)
+    if stopped:
+        client.set_terminated(rid, status="KILLED")
+    return module.summary
+
+
+def default_run_name(cfg) -> str:
+    """``ppo_<scenario>_N<robots>_<start time>``: tells runs apart in the MLflow run list."""
+    return f"ppo_{cfg.scenario}_N{cfg.n_robots}_{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _finish(args, cfg, out, module, client, rid, res, export, last_val, stopped):
+    from srl_mpc_tensordict.render import save_gif
+    from srl_mpc_tensordict.training.artifacts import (
+        deploy_controller,
+        plot_reactive_pair,
+        reactive_pair_trace,
+    )
+
     if res is not None and res.frames:
         gif = save_gif(next(iter(res.frames.values())), out / "artifacts" / "validation.gif", every=2)
         client.log_artifact(rid, str(gif), "media")
@@ -167,7 +199,8 @@ def main(argv=None):
             client.log_artifact(rid, str(path), where)
     summary = {"frames": module.frames_done, "wall_time_s": round(module.wall_s, 1),
                "fps": module.frames_done / max(module.wall_s, 1e-9), "validation": last_val,
-               "best_val_success": module.best_val_success, "mlflow_run_id": rid}
+               "best_val_success": module.best_val_success, "mlflow_run_id": rid,
+               "stopped_by": stopped}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     client.log_artifact(rid, str(out / "summary.json"))
     if args.export:
@@ -176,7 +209,7 @@ def main(argv=None):
         shutil.copy(src, args.export)
         print(f"exported {src} -> {args.export}")
     print(json.dumps(summary, indent=2))
-    return summary
+    module.summary = summary
 
 
 if __name__ == "__main__":
@@ -184,3 +217,7 @@ if __name__ == "__main__":
         main()
     except (ValueError, FileNotFoundError) as err:  # configuration errors: one clear line
         sys.exit(f"train.py: error: {err}")
+    except KeyboardInterrupt as err:  # a second SIGINT / SIGTERM outside the fit: stop at once
+        print(f"train.py: stopped at once ({err or 'interrupt'}); the last checkpoint is in "
+              "<out-dir>/checkpoints, continue with --resume", file=sys.stderr)
+        sys.exit(130)

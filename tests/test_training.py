@@ -185,3 +185,57 @@ def test_watchdog_replaces_a_collector_whose_weight_update_stalls():
     assert next(iter(off)) == (0, 0)
     with pytest.raises(ValueError, match="collect_timeout_s=-1"):
         TrainConfig(collect_timeout_s=-1)
+
+
+def _wait_for_checkpoint(proc, ckpts: Path, seconds: float = 240) -> None:
+    deadline = time.time() + seconds
+    while time.time() < deadline and proc.poll() is None:
+        if list(ckpts.glob("batch*.ckpt")):
+            return
+        time.sleep(0.5)
+    assert proc.poll() is None, f"training ended before it could be stopped:\n{proc.stdout.read()}"
+    raise AssertionError(f"no checkpoint written within {seconds} s")
+
+
+# About 40 s on 2 cores: a real multisync run stopped as `timeout` stops it (SIGTERM to the whole
+# process group, workers included), then resumed.
+@pytest.mark.parametrize("sig", [signal.SIGTERM])
+def test_sigterm_stops_cleanly_marks_the_run_killed_and_resumes_without_duplicate_steps(
+        tmp_path, sig):
+    proc, uri = _train(tmp_path, "--frames", "48000", start_new_session=True)
+    ckpts = tmp_path / "out" / "checkpoints"
+    _wait_for_checkpoint(proc, ckpts)
+    children = _children(proc.pid)
+    assert len(children) >= 2, f"expected multisync worker processes, found {children}"
+    os.killpg(proc.pid, sig)  # as `timeout` and Ctrl-C do: the trainer and its workers
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out and "process failed" not in out, out
+    assert f"{signal.Signals(sig).name}: stopped after" in out
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(c) for c in children):
+        time.sleep(0.5)
+    assert not [c for c in children if _alive(c)], "collector workers outlived the stop"
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run = client.search_runs([client.get_experiment_by_name("resume-test").experiment_id])[0]
+    assert run.info.status == "KILLED"
+    assert run.info.run_name.startswith("ppo_random_polygon_N4_")
+    assert "checkpoints/last.ckpt" in {a.path for a in client.list_artifacts(run.info.run_id,
+                                                                             "checkpoints")}
+    state = torch.load(ckpts / "last.ckpt", map_location="cpu", weights_only=False)["srl_mpc"]
+    stopped_batches = state["batches_done"]
+    assert 0 < state["frames_done"] < 48000
+    history = client.get_metric_history(run.info.run_id, "train/frames")
+    assert max(m.step for m in history) == stopped_batches  # the checkpoint has every batch
+
+    proc, _ = _train(tmp_path, "--resume", "--frames", str(state["frames_done"] + 400))
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    run = client.get_run(run.info.run_id)
+    assert run.info.status == "FINISHED"
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/frames")]
+    assert len(steps) == len(set(steps)), f"duplicate metric steps after the resume: {sorted(steps)}"
+    assert max(steps) > stopped_batches

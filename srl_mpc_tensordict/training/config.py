@@ -33,7 +33,9 @@ class TrainConfig:
         formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend
             (the cvxpylayers layer); rollout_solver: the solver of the no-grad collection and
             validation rollouts (``"daqp"``, or ``"layer"`` for the layer's own).
-        val_every: validate every this many batches (0 = never); val_episodes, val_robots,
+        val_every: validate every this many batches (0 = never); val_first: also validate
+            (and so export a policy and upload it) after this many batches, so that a short or
+            stopped run has results in MLflow (0 = only every ``val_every``); val_episodes, val_robots,
             val_seed: validation episodes on their own seed family (a validation family, never
                 the paper seed 100, the test family or the training seed).
         ckpt_every: Lightning checkpoint every this many batches (resume points).
@@ -91,6 +93,7 @@ class TrainConfig:
     solver: str = "moreau"
     rollout_solver: str = "daqp"
     val_every: int = 400
+    val_first: int = 50
     val_episodes: int = 16
     val_robots: int = 15
     val_seed: int = 1000
@@ -113,6 +116,12 @@ class TrainConfig:
     init_log_scale: float = -1.0
     detour: bool | None = None
     guard: bool | None = None
+
+    def validates_at(self, batch: int) -> bool:
+        """Whether training validates after its ``batch``-th batch (1-based)."""
+        if not self.val_every:
+            return False
+        return batch % self.val_every == 0 or batch == self.val_first
 
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
@@ -140,8 +149,9 @@ class TrainConfig:
         if not self.collect_timeout_s >= 0:
             raise ValueError(f"TrainConfig: collect_timeout_s={self.collect_timeout_s} must be "
                              ">= 0 (0 = no watchdog)")
-        if self.val_every < 0:
-            raise ValueError(f"TrainConfig: val_every={self.val_every} must be >= 0")
+        for name in ("val_every", "val_first"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 0")
         if not -5.0 <= self.init_log_scale <= 0.0:
             raise ValueError(f"TrainConfig: init_log_scale={self.init_log_scale} must be in "
                              "[-5, 0] (the actor's log-scale clamp)")

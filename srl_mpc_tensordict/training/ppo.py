@@ -43,7 +43,9 @@ def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int):
     from torchrl.envs import RewardSum
 
     from ..envs import make_env
+    from .stopping import shield_worker
 
+    shield_worker()  # in a collector worker: the main process handles SIGTERM / SIGINT
     return make_env(cfg.scenario, n_robots=cfg.n_robots, num_envs=cfg.num_envs, seed=seed,
                     mode="training", formulation=formulation, params=cfg.param_space(),
                     reward=cfg.reward_config(),
@@ -137,6 +139,12 @@ class CollectorDataset(IterableDataset):
         self.collector = None
         self.rebuilds = 0
         self._stalled: str | None = None
+        self._closed: set[int] = set()
+
+    def close(self) -> None:
+        """Shut the current collector down now (idempotent; the iterator's end does it too)."""
+        if self.collector is not None:
+            self._shutdown(self.collector)
 
     def __iter__(self):
         self.collector = self.make_collector(self.rebuilds)
@@ -185,6 +193,9 @@ class CollectorDataset(IterableDataset):
         return iter(self.collector)
 
     def _shutdown(self, collector, kill: bool = False) -> None:
+        if id(collector) in self._closed:
+            return
+        self._closed.add(id(collector))
         procs = list(getattr(collector, "procs", []) or [])
         if kill:
             for proc in procs:
@@ -255,6 +266,8 @@ class PPOModule(pl.LightningModule):
         self._bar = None
         self._t_last = None
         self.val_callback = None  # set by the job: fn(module) -> dict of validation metrics
+        self.stop = None  # set by the job: a GracefulStop; its request ends the fit after a batch
+        self.stopped_by: str | None = None  # the signal's name when a stop request ended the fit
 
     # ------------------------------------------------------------------ data
     def make_collector(self, rebuild: int = 0):
@@ -297,6 +310,9 @@ class PPOModule(pl.LightningModule):
     def on_train_end(self):
         if self._bar is not None:
             self._bar.close()
+        dataset = getattr(self, "_dataset", None)
+        if dataset is not None:
+            dataset.close()  # no worker outlives the fit, whatever ended it
 
     def on_train_batch_start(self, batch, batch_idx):
         if self.frames_done >= self.cfg.frames:
@@ -390,10 +406,14 @@ class PPOModule(pl.LightningModule):
             self.logger.log_metrics(metrics, step=self.batches_done)
         if self._bar is not None:
             self._bar.update(min(robot_frames, max(cfg.frames - self._bar.n, 0)))
-            self._bar.set_postfix(fps=f"{metrics['train/fps']:.0f}",
-                                  success=f"{100 * a / ended:.0f}%",
+            # The bar's own rate (robot-frames/s) is the one rate shown.
+            self._bar.set_postfix(success=f"{100 * a / ended:.0f}%",
                                   coll=f"{100 * c / ended:.0f}%")
-        if cfg.val_every and self.val_callback and self.batches_done % cfg.val_every == 0:
+        if self.stop is not None and self.stop.requested:
+            self.stopped_by = self.stop.requested
+            self.trainer.should_stop = True
+            return
+        if self.val_callback and cfg.validates_at(self.batches_done):
             self.val_callback(self)
             self._t_last = time.perf_counter()  # validation time is not training throughput
 
