@@ -201,8 +201,11 @@ def main(argv=None):
             if run is not None:
                 import mlflow
 
-                mlflow.log_metrics({f"{s['controller']}.N{n}.{k}": float(v) for k, v in s.items()
-                                    if isinstance(v, (int, float))})
+                # One series per controller and column, stepped by N: MLflow charts it across
+                # the densities (the step axis is N).
+                mlflow.log_metrics({f"{s['controller']}/{k}": float(v) for k, v in s.items()
+                                    if isinstance(v, (int, float)) and k not in ("robots", "seed")},
+                                   step=int(n))
                 for g in gifs:
                     mlflow.log_artifact(str(g), "gifs")
             pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
@@ -218,6 +221,9 @@ def main(argv=None):
 
             for f in ("results.csv", "results.md", "outcomes.png", "success_vs_n.png"):
                 mlflow.log_artifact(str(out / f))
+            # The table itself, which the MLflow UI shows (and compares across runs) as a table.
+            cols = sorted({k for r in rows for k in r})
+            mlflow.log_table({c: [r.get(c) for r in rows] for c in cols}, "results_table.json")
     finally:
         if run is not None:
             run.__exit__(None, None, None)

@@ -1,6 +1,7 @@
 """lightning_jobs/evaluate.py: resuming a sweep keeps finished cells and runs only the missing ones."""
 
 import csv
+import json
 
 from lightning_jobs.evaluate import main
 
@@ -108,3 +109,21 @@ def test_no_guard_flag_reaches_the_controller_and_names_the_cell(tmp_path, monke
                  "--no-detour", "--no-static-cap", "--out", str(tmp_path)] + BASE)
     assert seen == [("manual_mpc", False, False, None), ("orca", None, None, "unset")]
     assert [r["controller"] for r in rows] == ["manual_mpc_nodetour_noguard_nostaticcap", "orca"]
+
+
+def test_mlflow_metrics_chart_across_n_and_the_table_is_logged(tmp_path):
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    rows = main(["--controllers", "manual_mpc", "--robots", "2", "3", "--out", str(tmp_path),
+                 "--tracking-uri", uri, "--experiment", "eval-test"]
+                + [a for a in BASE if a != "--no-mlflow"])
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run = client.search_runs([client.get_experiment_by_name("eval-test").experiment_id])[0]
+    history = client.get_metric_history(run.info.run_id, "manual_mpc/success")
+    assert sorted((m.step, m.value) for m in history) == [(r["robots"], r["success"]) for r in rows]
+    mlflow.artifacts.download_artifacts(run_id=run.info.run_id, artifact_path="results_table.json",
+                                        dst_path=str(tmp_path / "dl"), tracking_uri=uri)
+    data = json.loads((tmp_path / "dl" / "results_table.json").read_text())
+    assert data["columns"] and len(data["data"]) == 2
+    assert data["data"][0][data["columns"].index("robots")] == 2
