@@ -24,7 +24,9 @@ demo: install
 test: install
 	$(PY) -m pytest -q
 
+# The slow tests include Ray training: the optional extra is installed for them.
 test-slow: install
+	$(PIP) install -q -c ci/constraints.txt -e ".[test,ray]"
 	$(PY) -m pytest -q -m slow
 
 clean:

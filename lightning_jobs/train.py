@@ -147,7 +147,7 @@ def main(argv=None):
     print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
           f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
           f"{cfg.steps_per_batch} steps"
-          f"{f' × {cfg.workers} workers' if cfg.collector == 'multisync' else ''}); "
+          f"{f' × {cfg.workers} workers' if cfg.collector in ('multisync', 'ray') else ''}); "
           f"MLflow {uri} run {rid}")
     with GracefulStop() as stop:
         module.stop = stop

@@ -430,7 +430,12 @@ class SRLMPCModule(TensorDictModuleBase):
         if self.formulation.static_d_safe_m is not None:
             self.in_keys.append(keys.GSF_STATIC)
         self.out_keys = [keys.ACTION, keys.PLAN_STATES, keys.PLAN_CONTROLS, keys.MPC_STATUS]
-        self._layer = self._build_layer()
+        # The layer is kept out of the module tree on purpose: cvxpylayers registers its problem
+        # data (P, q, A) as sparse CSR buffers, which are constants of the formulation, not
+        # weights. In the tree they would enter every state_dict and every collector weight
+        # update, and Ray's weight sync cannot send sparse tensors ("Sparse CSR tensors do not
+        # have is_contiguous"). Pickling (collector workers) still carries the layer.
+        object.__setattr__(self, "_layer", self._build_layer())
 
     # ------------------------------------------------------------------ problem
     @property

@@ -29,7 +29,11 @@ class TrainConfig:
         seed: training seed (0; never a held-out family of ``srl_mpc_tensordict.seeds``).
         collector: ``"multisync"`` (``MultiSyncCollector`` with ``workers`` processes of
             ``num_envs`` worlds each, one thread each; 1.6–1.7× the robot-frames/s of one process
-            on 2 cores) or ``"sync"`` (one process, ``torchrl.collectors.Collector``).
+            on 2 cores), ``"sync"`` (one process, ``torchrl.collectors.Collector``) or ``"ray"``
+            (TorchRL's ``RayCollector``: ``workers`` Ray actors of one CPU each, each a
+            ``Collector`` of ``num_envs`` worlds; ``pip install -e ".[ray]"``).
+        ray_address: the Ray cluster to join (``ray start --head`` prints it; ``"auto"`` = the
+            one this machine belongs to); None = start a local Ray with this machine's cores.
         formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend
             (the cvxpylayers layer); rollout_solver: the solver of the no-grad collection and
             validation rollouts (``"daqp"``, or ``"layer"`` for the layer's own).
@@ -89,6 +93,7 @@ class TrainConfig:
     seed: int = 0
     collector: str = "multisync"
     workers: int = 2
+    ray_address: str | None = None
     formulation: str = "default"
     solver: str = "moreau"
     rollout_solver: str = "daqp"
@@ -130,9 +135,9 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 1")
-        if self.collector not in ("sync", "multisync"):
+        if self.collector not in ("sync", "multisync", "ray"):
             raise ValueError(f"TrainConfig: collector={self.collector!r} is not allowed; "
-                             "allowed: 'sync', 'multisync'")
+                             "allowed: 'sync', 'multisync', 'ray'")
         for name in ("gamma", "gae_lambda"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
@@ -199,8 +204,8 @@ class TrainConfig:
 
     @property
     def collector_processes(self) -> int:
-        """Processes that collect a batch: ``workers`` for ``multisync``, else 1."""
-        return self.workers if self.collector == "multisync" else 1
+        """Processes that collect a batch: ``workers`` for ``multisync`` and ``ray``, else 1."""
+        return self.workers if self.collector in ("multisync", "ray") else 1
 
     @property
     def steps_per_batch(self) -> int:

@@ -212,6 +212,62 @@ class CollectorDataset(IterableDataset):
             log.warning("collector shutdown after a stall: %s", err)
 
 
+def make_ray_collector(make_envs, policy, cfg: TrainConfig, **kw):
+    """TorchRL's ``RayCollector``: one Ray actor (1 CPU) per entry of ``make_envs``, each an
+    in-process ``Collector`` of ``num_envs`` worlds; a batch is every actor's chunk side by side
+    (``sync=True``, as the multisync collector), batch [workers · num_envs, T].
+
+    ``cfg.ray_address`` joins a running cluster; None starts a local Ray with this machine's
+    cores. ``update_policy_weights_()`` sends the weights through Ray's object store."""
+    try:
+        import ray  # noqa: F401
+        from torchrl.collectors.distributed import RayCollector
+    except ImportError as err:
+        raise ImportError("collector='ray' needs Ray: pip install -e '.[ray]'") from err
+    import os
+
+    from torchrl.collectors import Collector
+
+    class _WorkersSideBySide(RayCollector):
+        # RayCollector stacks the workers' [E, T] chunks into [W, E, T]; the PPO step (and the
+        # multisync collector) take them side by side, [W·E, T].
+        def iterator(self):
+            for td in super().iterator():
+                yield td.flatten(0, 1) if td is not None and td.batch_dims == 3 else td
+
+    # One torch thread per worker, as the multisync workers; their warnings stay in Ray's logs.
+    env_vars = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "RL_WARNINGS": "False",
+                "PYTHONWARNINGS": "ignore"}
+    init = {"address": cfg.ray_address} if cfg.ray_address else {
+        "num_cpus": os.cpu_count(), "include_dashboard": False, "log_to_driver": False}
+    init.update(runtime_env={"env_vars": env_vars}, ignore_reinit_error=True)
+    # RayCollector reads total_frames=-1 literally (its loop runs while collected < total) where
+    # the other collectors read it as "no end"; the fit ends the run, not the collector.
+    kw["total_frames"] = 2 ** 62
+    # Stopping (training/stopping.py): `timeout` and batch schedulers send SIGTERM to the whole
+    # process group, and a local Ray's processes are in it; Ray blocks SIGINT in them but not
+    # SIGTERM, so they would die mid-batch. They inherit the signal mask of the process that
+    # starts them, so SIGTERM is blocked while Ray starts (the trainer's own SIGTERM waits
+    # meanwhile and is handled once it is unblocked). ray.init also installs a C-level SIGTERM
+    # handler in this process that ends it at once: the job's handler is put back.
+    import signal
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        collector = _WorkersSideBySide(
+            make_envs, policy, collector_class=Collector, num_collectors=len(make_envs),
+            sync=True, ray_init_config=init, remote_configs={"num_cpus": 1, "num_gpus": 0},
+            collector_kwargs={"auto_register_policy_transforms": False}, **kw)
+        collector.update_policy_weights_(policy)  # connects the weight sync before a batch
+    finally:
+        for sig, handler in handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+    return collector
+
+
 class PPOModule(pl.LightningModule):
     """SRL-MPC PPO (SPEC §5) with manual optimisation.
 
@@ -285,6 +341,8 @@ class PPOModule(pl.LightningModule):
                 for w in range(cfg.workers)]
         # Each worker collects frames_per_batch / workers; one thread per worker on 2 cores.
         kw["frames_per_batch"] = cfg.steps_per_batch * cfg.num_envs * cfg.workers
+        if cfg.collector == "ray":
+            return make_ray_collector(make, self.policy.pipeline, cfg, **kw)
         return MultiSyncCollector(make, self.policy.pipeline, num_threads=1, **kw)
 
     def train_dataloader(self):
@@ -373,7 +431,7 @@ class PPOModule(pl.LightningModule):
         t0 = time.perf_counter()
         losses = self.ppo_update(batch)
         t_ppo = time.perf_counter() - t0
-        if cfg.collector == "multisync":
+        if cfg.collector in ("multisync", "ray"):
             self._dataset.update_weights()
         now = time.perf_counter()
         dt = now - self._t_last
@@ -449,6 +507,10 @@ class PPOModule(pl.LightningModule):
                 v = sd.pop(k)
                 if k.startswith(head):
                     sd["loss.critic_network." + k[len(head):]] = v
+        # Checkpoints written while the MPC layer was in the module tree hold its problem data
+        # (sparse P, q, A; constants rebuilt from the formulation).
+        for k in [k for k in sd if k.rsplit(".", 2)[-2:-1] == ["_layer"]]:
+            sd.pop(k)
         st = checkpoint.get("srl_mpc", {})
         self.frames_done = int(st.get("frames_done", 0))
         self.batches_done = int(st.get("batches_done", 0))
