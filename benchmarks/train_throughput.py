@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Training throughput (robot-frames/s) and where the time goes: MPC solve, policy network, env
 (GSFs, nominal, reference, dynamics), PPO update; in-process ``Collector`` vs a 2-process
-``MultiSyncCollector``.
+``MultiSyncCollector`` vs Ray (``--modes ray``: TorchRL's ``RayCollector``, the ``[ray]`` extra).
 
     python benchmarks/train_throughput.py --batches 30 --num-envs 8
 
@@ -67,7 +67,7 @@ def run(mode: str, args) -> dict:
         snap = dict(bucket)
         t0 = time.perf_counter()
         module.ppo_update(batch)
-        if mode == "multisync":
+        if mode in ("multisync", "ray"):
             col.update_policy_weights_()
         t_ppo = time.perf_counter() - t0
         frames = batch.get(("agents", "active")).numel()
@@ -121,8 +121,10 @@ def main(argv=None):
                  if "mpc_s" in r else "— | — | — | —")
         print(f"| {r['mode']} | {r['frames']} | {r['fps']:.0f} | {r['collect_s']:.3f} | "
               f"{r['ppo_s']:.3f} | {extra} |")
-    if len(results) == 2:
-        print(f"\nmultisync / sync throughput ratio: {results[1]['fps'] / results[0]['fps']:.2f}")
+    by = {r["mode"]: r["fps"] for r in results}
+    for a, b in (("multisync", "sync"), ("ray", "multisync"), ("ray", "sync")):
+        if a in by and b in by:
+            print(f"\n{a} / {b} throughput ratio: {by[a] / by[b]:.2f}")
 
 
 if __name__ == "__main__":

@@ -61,7 +61,13 @@ def main(argv=None):
     # We checkpoint after each PPO update on purpose (resume continues from the updated weights).
     warnings.filterwarnings("ignore", message="Using ModelCheckpoint with manual optimization")
     warnings.filterwarnings("ignore", message=".*isinstance\\(treespec, LeafSpec\\)")
+    import logging
+
     import lightning.pytorch as pl
+
+    # Lightning advertises a cloud logger on every run; this job logs to MLflow.
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(
+        lambda record: "litlogger" not in record.getMessage())
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import MLFlowLogger
 
@@ -157,7 +163,7 @@ def main(argv=None):
             if stop.requested:
                 client.set_terminated(rid, status="KILLED")
             raise
-        trainer.save_checkpoint(out / "checkpoints" / "last.ckpt")
+        trainer.save_checkpoint(out / "checkpoints" / "last.ckpt", weights_only=False)
         stopped = module.stopped_by or stop.requested
         if stopped:
             print(f"{stopped}: stopped after {module.batches_done} batches "
