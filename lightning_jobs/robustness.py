@@ -137,6 +137,24 @@ def run_cells(cfg: dict, todo: list, workers: int, log=print) -> tuple[list[dict
     Returns:
         (rows in ``todo`` order, error messages of the cells that failed).
     """
+    # Level 0 of every perturbation is the same unperturbed run (make_perturbation returns the
+    # controller and env unchanged; tests/test_perturbations.py): it runs once, and its row is
+    # copied to the other perturbations' level-0 cells.
+    zero = [i for i, (_, level) in enumerate(todo) if level == 0]
+    copies = {i: zero[0] for i in zero[1:]}
+    full_todo, todo = todo, [c for i, c in enumerate(todo) if i not in copies]
+    rows, errors = _run_unique(cfg, todo, workers, log)
+    index = {todo[i]: r for i, r in rows.items()}
+    out = []
+    for i, (kind, level) in enumerate(full_todo):
+        src = full_todo[copies.get(i, i)]
+        if src in index:
+            out.append({**index[src], "perturbation": kind, "level": level})
+    return out, errors
+
+
+def _run_unique(cfg: dict, todo: list, workers: int, log=print) -> tuple[dict, list[str]]:
+    """Run the cells of ``todo``; returns ({index in todo: row} of the cells that ran, errors)."""
     rows: dict[int, dict] = {}
     errors: list[str] = []
     t0 = time.perf_counter()
@@ -180,7 +198,7 @@ def run_cells(cfg: dict, todo: list, workers: int, log=print) -> tuple[list[dict
                     done(futures[fut], err=f"{type(exc).__name__}: {exc}")
                 else:
                     done(futures[fut], fut.result())
-    return [rows[i] for i in sorted(rows)], errors
+    return rows, errors
 
 
 def load_thresholds(path: str | Path, controller: str) -> dict:
@@ -284,8 +302,10 @@ def main(argv=None) -> int:
     cfg = {k: getattr(args, k) for k in ("controller", "scenario", "robots", "episodes", "seed",
                                          "num_envs", "max_steps", "threads", "checkpoint",
                                          "compensate_delay")}
+    runs = len(todo) - max(0, sum(1 for _, lv in todo if lv == 0) - 1)
     print(f"robustness: {args.controller}, N = {args.robots}, {len(todo)} cells × {args.episodes} "
-          f"episodes, {workers} worker(s) × {args.threads} thread(s) -> {out}", flush=True)
+          f"episodes ({runs} runs: level 0 is one unperturbed run), {workers} worker(s) × "
+          f"{args.threads} thread(s) -> {out}", flush=True)
     run = None
     if not args.no_mlflow:
         import mlflow

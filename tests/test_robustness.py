@@ -32,10 +32,13 @@ def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path, repo_roo
                           text=True, timeout=300, check=False)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     assert "--check failed" in proc.stderr and "noise level=0.0" in proc.stderr
-    assert "[15/15]" in proc.stdout and "ETA" in proc.stdout
+    # 15 cells, of which the three level-0 cells are one unperturbed run.
+    assert "[13/13]" in proc.stdout and "ETA" in proc.stdout
     rows = list(csv.DictReader((out / "robustness.csv").open()))
     assert [(r["perturbation"], float(r["level"])) for r in rows] == [
         (k, float(lv)) for k in SWEEP_LEVELS for lv in SWEEP_LEVELS[k]]
+    zero = [r for r in rows if float(r["level"]) == 0]
+    assert len(zero) == 3 and len({(r["success"], r["path_mean"], r["time_mean"]) for r in zero}) == 1
     for col in ("controller", "robots", "episodes", "seed", "success", "collision", "timeout",
                 "time_mean", "speed_mean", "path_mean", "perturbation", "level"):
         assert col in rows[0]
