@@ -1,0 +1,187 @@
+"""SARL (Chen et al. 2019): an attention-pooled state-value network with a one-step lookahead
+over 81 holonomic actions (SPEC §11; reference: CrowdNav ``crowd_nav/policy/sarl.py``,
+``cadrl.py``, ``multi_human_rl.py``, read from their code).
+
+Everything here is batched torch: the lookahead evaluates actions × robots × worlds in one call
+of the value network (CrowdNav loops over the actions in Python, one network call each).
+
+Adaptations to our setting (ours, not the paper's):
+
+- every robot runs the same SARL, decentralised; its "humans" are the robots it senses (SPEC §9)
+  and the static obstacle parts, each a disc of its circumscribed radius about its reference
+  point (obstacle parts: about their vertex centroid, velocity 0);
+- the value network takes a variable number of neighbours per robot, padded to H with a
+  ``mask``; the attention softmax runs over the real ones only. CrowdNav masks scores that are
+  exactly 0 instead, which also drops a real neighbour whose score happens to be 0;
+- the kinematics are holonomic (CrowdNav's ``holonomic``: the 16 headings cover the full circle,
+  θ' = 0 in the rotated state); the chosen (vx, vy) becomes (v, ω) through the heading controller
+  that the VO baselines use (``heading.holonomic_to_unicycle``).
+
+Shapes: ``...`` is any batch (worlds, robots); H the padded neighbour count; A = 81 actions.
+Ego state rows are ``(px, py, vx, vy, r, gx, gy, v_pref, θ)`` (9), neighbour rows
+``(px, py, vx, vy, r)`` (5), in the world frame [m, m/s, rad].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+SELF_DIM = 6  # (d_g, v_pref, θ', r, vx', vy') of the rotated row
+ROW_DIM = 13  # the rotated joint row: self (6) + neighbour (7)
+N_SPEEDS, N_HEADINGS = 5, 16
+N_ACTIONS = 1 + N_SPEEDS * N_HEADINGS  # stop + 5 speeds × 16 headings = 81
+
+
+def _mlp(dims: list[int], last_relu: bool = False) -> nn.Sequential:
+    """CrowdNav's ``mlp``: Linear layers with ReLU between them (and after the last one if
+    ``last_relu``)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2 or last_relu:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SARLValueNetwork(nn.Module):
+    """V(s) of SARL: mlp1 13→150→100 (ReLU after the last layer), mlp2 100→100→50, attention
+    200→100→100→1 on ``[e_j, mean_j e_j]`` with a masked softmax, mlp3 (6 + 50)→150→100→100→1.
+
+    Args of forward:
+        rows: (..., H, 13) rotated joint rows (:func:`rotate`); the self part (first 6) is the
+            same in every row of a robot.
+        mask: (..., H) bool, True for real neighbours (None = all real). A robot with no real
+            neighbour gets a zero pooled feature.
+
+    Returns:
+        (..., 1) state value.
+    """
+
+    def __init__(self, mlp1=(150, 100), mlp2=(100, 50), attention=(100, 100, 1),
+                 mlp3=(150, 100, 100, 1)):
+        super().__init__()
+        self.mlp1 = _mlp([ROW_DIM, *mlp1], last_relu=True)
+        self.mlp2 = _mlp([mlp1[-1], *mlp2])
+        self.attention = _mlp([2 * mlp1[-1], *attention])
+        self.mlp3 = _mlp([SELF_DIM + mlp2[-1], *mlp3])
+
+    def forward(self, rows: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if rows.shape[-1] != ROW_DIM or rows.dim() < 2:
+            raise ValueError(f"SARLValueNetwork: rows shape {tuple(rows.shape)} must be "
+                             f"(..., H, {ROW_DIM})")
+        if rows.shape[-2] == 0:
+            raise ValueError("SARLValueNetwork: H = 0 rows; pad with one masked row")
+        if mask is None:
+            mask = torch.ones(rows.shape[:-1], dtype=torch.bool, device=rows.device)
+        if mask.shape != rows.shape[:-1]:
+            raise ValueError(f"SARLValueNetwork: mask shape {tuple(mask.shape)} must be "
+                             f"{tuple(rows.shape[:-1])}")
+        e = self.mlp1(rows)  # (..., H, 100)
+        m = mask.unsqueeze(-1).to(e.dtype)
+        count = m.sum(-2, keepdim=True)
+        mean = (e * m).sum(-2, keepdim=True) / count.clamp_min(1.0)  # mean over real neighbours
+        scores = self.attention(torch.cat([e, mean.expand_as(e)], -1)).squeeze(-1)  # (..., H)
+        scores = scores.masked_fill(~mask, float("-inf"))
+        weights = torch.softmax(scores, -1)
+        weights = torch.where(mask, weights, torch.zeros_like(weights))  # all-padding rows: 0
+        pooled = (weights.unsqueeze(-1) * self.mlp2(e)).sum(-2)  # (..., 50)
+        return self.mlp3(torch.cat([rows[..., 0, :SELF_DIM], pooled], -1))
+
+
+def rotate(ego: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """Joint rows in the robot's goal-aligned frame (x' towards the goal), CrowdNav's ``rotate``
+    for holonomic kinematics.
+
+    Args:
+        ego: (..., 9) ``(px, py, vx, vy, r, gx, gy, v_pref, θ)``.
+        neighbors: (..., H, 5) ``(px, py, vx, vy, r)``.
+
+    Returns:
+        (..., H, 13) ``[d_g, v_pref, θ' = 0, r, vx', vy', px_j', py_j', vx_j', vy_j', r_j, d_j,
+        r + r_j]`` with d_j the centre distance.
+    """
+    if ego.shape[-1] != 9 or neighbors.shape[-1] != 5 or ego.shape[:-1] != neighbors.shape[:-2]:
+        raise ValueError(f"rotate: ego {tuple(ego.shape)} must be (..., 9) and neighbors "
+                         f"{tuple(neighbors.shape)} (..., H, 5) with the same batch")
+    e = ego.unsqueeze(-2).expand(*neighbors.shape[:-1], 9)
+    px, py, vx, vy, r, gx, gy, v_pref = (e[..., i] for i in range(8))
+    rot = torch.atan2(gy - py, gx - px)
+    c, s = torch.cos(rot), torch.sin(rot)
+    dg = torch.hypot(gx - px, gy - py)
+    qx, qy, wx, wy, rj = (neighbors[..., i] for i in range(5))
+    dx, dy = qx - px, qy - py
+    cols = [dg, v_pref, torch.zeros_like(dg), r,
+            vx * c + vy * s, vy * c - vx * s,
+            dx * c + dy * s, dy * c - dx * s,
+            wx * c + wy * s, wy * c - wx * s,
+            rj, torch.hypot(dx, dy), r + rj]
+    return torch.stack(cols, -1)
+
+
+def action_space(v_pref: float = 1.0, dtype=torch.float32) -> torch.Tensor:
+    """(81, 2) holonomic velocities [m/s]: stop, then for each of 16 headings in [0, 2π) the 5
+    speeds (e^{(i+1)/5} − 1)/(e − 1)·v_pref (CrowdNav's order)."""
+    speeds = torch.tensor([(math.exp((i + 1) / N_SPEEDS) - 1) / (math.e - 1) * v_pref
+                           for i in range(N_SPEEDS)], dtype=torch.float64)
+    heads = torch.arange(N_HEADINGS, dtype=torch.float64) * (2 * math.pi / N_HEADINGS)
+    h, sp = torch.meshgrid(heads, speeds, indexing="ij")
+    moves = torch.stack([sp * torch.cos(h), sp * torch.sin(h)], -1).reshape(-1, 2)
+    return torch.cat([torch.zeros(1, 2, dtype=torch.float64), moves]).to(dtype)
+
+
+def reward(ego: torch.Tensor, neighbors: torch.Tensor, mask: torch.Tensor | None,
+           dt: float) -> torch.Tensor:
+    """CrowdNav's ``compute_reward`` on a (propagated) state: −0.25 on a collision (a disc
+    overlap), else +1 within r of the goal, else (d_min − 0.2)·0.5·dt if d_min < 0.2 m, else 0.
+
+    Args:
+        ego: (..., 9); neighbors: (..., H, 5); mask: (..., H) bool (None = all real).
+
+    Returns:
+        (...,) reward.
+    """
+    gap = (torch.hypot(neighbors[..., 0] - ego[..., None, 0], neighbors[..., 1] - ego[..., None, 1])
+           - ego[..., None, 4] - neighbors[..., 4])
+    if mask is not None:
+        gap = gap.masked_fill(~mask, float("inf"))
+    d_min = gap.min(-1).values if gap.shape[-1] else torch.full(ego.shape[:-1], float("inf"))
+    at_goal = torch.hypot(ego[..., 0] - ego[..., 5], ego[..., 1] - ego[..., 6]) < ego[..., 4]
+    out = torch.zeros_like(d_min)
+    out = torch.where(d_min < 0.2, (d_min - 0.2) * 0.5 * dt, out)
+    out = torch.where(at_goal, torch.ones_like(out), out)
+    return torch.where(d_min < 0, torch.full_like(out, -0.25), out)
+
+
+def lookahead(net: SARLValueNetwork, ego: torch.Tensor, neighbors: torch.Tensor,
+              mask: torch.Tensor | None, actions: torch.Tensor, dt: float = 0.1,
+              gamma: float = 0.9) -> torch.Tensor:
+    """One-step lookahead values of every action: r(s, a) + γ^{dt·v_pref}·V(s′), with the robot
+    moved by the action and its neighbours at constant velocity for dt (CrowdNav's
+    ``MultiHumanRL.predict`` without querying the env).
+
+    Args:
+        net: the value network. ego: (..., 9); neighbors: (..., H, 5); mask: (..., H) or None.
+        actions: (A, 2) holonomic velocities [m/s] (:func:`action_space`).
+        dt: step [s]; gamma: discount per unit of dt·v_pref.
+
+    Returns:
+        (..., A) action values, one network call for all actions, robots and worlds.
+    """
+    if neighbors.shape[-2] == 0:  # no neighbour at all: one masked placeholder row
+        neighbors = torch.zeros(*neighbors.shape[:-2], 1, 5, dtype=ego.dtype)
+        mask = torch.zeros(neighbors.shape[:-1], dtype=torch.bool)
+    a = actions.to(ego.dtype)
+    n_a = a.shape[0]
+    nxt = ego.unsqueeze(-2).expand(*ego.shape[:-1], n_a, 9).clone()  # (..., A, 9)
+    nxt[..., 0:2] = nxt[..., 0:2] + a * dt
+    nxt[..., 2:4] = a
+    nb = neighbors.clone()
+    nb[..., 0:2] = nb[..., 0:2] + nb[..., 2:4] * dt  # constant velocity
+    nb = nb.unsqueeze(-3).expand(*nb.shape[:-2], n_a, *nb.shape[-2:])  # (..., A, H, 5)
+    m = None if mask is None else mask.unsqueeze(-2).expand(*mask.shape[:-1], n_a, mask.shape[-1])
+    rows = rotate(nxt, nb)
+    value = net(rows, m).squeeze(-1)  # (..., A)
+    return reward(nxt, nb, m, dt) + gamma ** (dt * ego[..., 7:8]) * value

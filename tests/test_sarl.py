@@ -1,0 +1,129 @@
+"""SARL's parts against independent oracles: CrowdNav's formulas element by element, a Python
+loop over the actions, and the geometry of the goal frame."""
+
+import math
+
+import pytest
+import torch
+
+from srl_mpc_tensordict.modules.baselines import sarl
+
+
+def _world(seed=0, batch=(3, 4), h=5):
+    g = torch.Generator().manual_seed(seed)
+    ego = torch.rand(*batch, 9, generator=g, dtype=torch.float64) * 8
+    ego[..., 2:4] = torch.rand(*batch, 2, generator=g, dtype=torch.float64) * 2 - 1
+    ego[..., 4] = 0.1 + 0.3 * torch.rand(batch, generator=g, dtype=torch.float64)
+    ego[..., 7] = 1.0
+    ego[..., 8] = torch.rand(batch, generator=g, dtype=torch.float64) * 6 - 3
+    nb = torch.rand(*batch, h, 5, generator=g, dtype=torch.float64) * 8
+    nb[..., 2:4] = torch.rand(*batch, h, 2, generator=g, dtype=torch.float64) * 2 - 1
+    nb[..., 4] = 0.1 + 0.3 * torch.rand(*batch, h, generator=g, dtype=torch.float64)
+    return ego, nb
+
+
+def _rotate_one(e, n):
+    """CrowdNav's cadrl.rotate for one (ego, neighbour) pair, scalar by scalar (holonomic)."""
+    px, py, vx, vy, r, gx, gy, v_pref, _ = e
+    qx, qy, wx, wy, rj = n
+    rot = math.atan2(gy - py, gx - px)
+    c, s = math.cos(rot), math.sin(rot)
+    return [math.hypot(gx - px, gy - py), v_pref, 0.0, r, vx * c + vy * s, vy * c - vx * s,
+            (qx - px) * c + (qy - py) * s, (qy - py) * c - (qx - px) * s,
+            wx * c + wy * s, wy * c - wx * s, rj, math.hypot(px - qx, py - qy), r + rj]
+
+
+def test_rotate_matches_crowdnav_formulas_element_by_element():
+    ego, nb = _world()
+    rows = sarl.rotate(ego, nb)
+    assert rows.shape == (3, 4, 5, 13)
+    for i in range(3):
+        for j in range(4):
+            for k in range(5):
+                want = _rotate_one(ego[i, j].tolist(), nb[i, j, k].tolist())
+                assert rows[i, j, k].tolist() == pytest.approx(want, abs=1e-12)
+
+
+def test_rotated_rows_do_not_depend_on_the_world_frame():
+    ego, nb = _world(seed=1)
+    phi, shift = 0.7, torch.tensor([3.0, -2.0], dtype=torch.float64)
+    rot = torch.tensor([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]],
+                       dtype=torch.float64)
+
+    def move(x, cols, pos=True):
+        out = x.clone()
+        out[..., cols] = x[..., cols] @ rot.T + (shift if pos else 0)
+        return out
+
+    ego2 = move(move(move(ego, [0, 1]), [5, 6]), [2, 3], pos=False)
+    nb2 = move(move(nb, [0, 1]), [2, 3], pos=False)
+    assert torch.allclose(sarl.rotate(ego2, nb2), sarl.rotate(ego, nb), atol=1e-10)
+    # In the goal frame the goal lies on +x': a robot moving straight at it has vy' = 0.
+    e = torch.tensor([1.0, 1.0, 0.6, 0.8, 0.2, 4.0, 5.0, 1.0, 0.0], dtype=torch.float64)
+    row = sarl.rotate(e, torch.zeros(1, 5, dtype=torch.float64))[0]
+    assert row[0].item() == pytest.approx(5.0) and row[4].item() == pytest.approx(1.0)
+    assert row[5].item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_action_space_is_stop_plus_five_exponential_speeds_by_sixteen_headings():
+    a = sarl.action_space(1.0, torch.float64)
+    assert a.shape == (sarl.N_ACTIONS, 2) == (81, 2)
+    assert a[0].tolist() == [0.0, 0.0]
+    speeds = [(math.exp((i + 1) / 5) - 1) / (math.e - 1) for i in range(5)]
+    for h in range(16):
+        for i in range(5):
+            v = a[1 + 5 * h + i]
+            assert v.norm().item() == pytest.approx(speeds[i])
+            assert math.atan2(v[1].item(), v[0].item()) % (2 * math.pi) == pytest.approx(
+                h * 2 * math.pi / 16, abs=1e-9)
+    assert speeds[-1] == pytest.approx(1.0)
+
+
+def test_lookahead_equals_a_loop_over_actions():
+    torch.manual_seed(0)
+    net = sarl.SARLValueNetwork().double()
+    ego, nb = _world(seed=2, batch=(2, 3), h=4)
+    mask = torch.tensor([[[True, True, False, True]] * 3, [[True, False, False, False]] * 3])
+    actions = sarl.action_space(1.0, torch.float64)
+    got = sarl.lookahead(net, ego, nb, mask, actions, dt=0.1, gamma=0.9)
+    assert got.shape == (2, 3, 81)
+    for k, a in enumerate(actions):
+        e = ego.clone()
+        e[..., 0:2] += a * 0.1
+        e[..., 2:4] = a
+        n = nb.clone()
+        n[..., 0:2] += n[..., 2:4] * 0.1
+        want = (sarl.reward(e, n, mask, 0.1)
+                + 0.9 ** (0.1 * e[..., 7]) * net(sarl.rotate(e, n), mask).squeeze(-1))
+        assert torch.allclose(got[..., k], want, atol=1e-12), k
+
+
+def test_padding_does_not_change_the_value_and_an_empty_scene_still_evaluates():
+    torch.manual_seed(1)
+    net = sarl.SARLValueNetwork().double()
+    ego, nb = _world(seed=3, batch=(2,), h=3)
+    rows = sarl.rotate(ego, nb)
+    padded = torch.cat([rows, torch.randn(2, 4, 13, dtype=torch.float64)], -2)
+    mask = torch.tensor([[True] * 3 + [False] * 4] * 2)
+    assert torch.allclose(net(rows), net(padded, mask), atol=1e-12)
+    values = sarl.lookahead(net, ego, nb[..., :0, :], None, sarl.action_space(1.0, torch.float64))
+    assert values.shape == (2, 81) and torch.isfinite(values).all()
+    # The layer sizes of SPEC §11 (CrowdNav's sarl.config).
+    dims = [m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    assert dims == [150, 100, 100, 50, 100, 100, 1, 150, 100, 100, 1]
+
+
+def test_reward_collision_goal_and_discomfort():
+    e = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.2, 5.0, 0.0, 1.0, 0.0], dtype=torch.float64)
+
+    def nb_at(x):
+        return torch.tensor([[x, 0.0, 0.0, 0.0, 0.2]], dtype=torch.float64)
+
+    assert sarl.reward(e, nb_at(0.3), None, 0.1).item() == -0.25  # gap −0.1: collision
+    assert sarl.reward(e, nb_at(0.5), None, 0.1).item() == pytest.approx((0.1 - 0.2) * 0.5 * 0.1)
+    assert sarl.reward(e, nb_at(3.0), None, 0.1).item() == 0.0
+    at_goal = e.clone()
+    at_goal[5] = 0.1
+    assert sarl.reward(at_goal, nb_at(3.0), None, 0.1).item() == 1.0
+    # A masked neighbour is ignored.
+    assert sarl.reward(e, nb_at(0.3), torch.tensor([False]), 0.1).item() == 0.0
