@@ -127,3 +127,67 @@ def test_reward_collision_goal_and_discomfort():
     assert sarl.reward(at_goal, nb_at(3.0), None, 0.1).item() == 1.0
     # A masked neighbour is ignored.
     assert sarl.reward(e, nb_at(0.3), torch.tensor([False]), 0.1).item() == 0.0
+
+
+def _env_td(n=6, seed=0):
+    from srl_mpc_tensordict.envs import make_env
+
+    env = make_env("random_polygon", n_robots=n, num_envs=1, seed=seed)
+    return env, env.reset()
+
+
+def test_neighbours_are_the_sensed_robots_and_the_obstacle_parts_nearest_first():
+    import numpy as np
+
+    from srl_mpc_tensordict.modules.baselines.heading import circumradius
+
+    env, td = _env_td(n=8, seed=3)
+    scene, _ = sarl.SARLPolicy().scene(td)
+    ego, nb, mask = sarl.scene_states(scene, 3.0, None)
+    r, pos, obs = circumradius(scene.footprint)[0], scene.pos[0], scene.obstacles[0]
+    centres = (obs.min(-2) + obs.max(-2)) / 2
+    for i in range(8):
+        # Oracle: a loop over the other robots with the sensing rule of SPEC §9, plus every
+        # obstacle part (a known map).
+        want = [tuple(np.round(pos[j], 9)) for j in range(8)
+                if j != i and np.linalg.norm(pos[j] - pos[i]) - r[j] <= 3.0]
+        want += [tuple(np.round(c, 9)) for c in centres]
+        real = nb[0, i][mask[0, i]]
+        assert sorted(tuple(np.round(x, 9)) for x in real[:, :2].numpy()) == sorted(want)
+        gaps = np.hypot(*(real[:, :2].numpy() - pos[i]).T) - r[i] - real[:, 4].numpy()
+        assert (np.diff(gaps) >= -1e-12).all()  # nearest first
+    assert torch.equal(ego[0, :, :2], torch.from_numpy(pos))
+
+
+def test_a_robot_outside_the_sensing_range_does_not_change_the_action():
+    import numpy as np
+
+    torch.manual_seed(0)
+    policy = sarl.SARLPolicy(sensing_range_m=3.0)
+    env, td = _env_td(n=6, seed=5)
+    scene, _ = policy.scene(td)
+    far = [j for j in range(1, 6) if np.linalg.norm(scene.pos[0, j] - scene.pos[0, 0])
+           - np.linalg.norm(scene.footprint[0, j], axis=-1).max() > 3.5]
+    assert far, "the world must have a robot beyond robot 0's sensing range"
+    policy.plan(scene)
+    before = policy.last_values[0, 0].clone()
+    scene.pos[0, far[0]] += np.array([0.3, -0.2])  # still outside the range
+    scene.vel[0, far[0]] = [0.7, 0.1]
+    policy.plan(scene)
+    assert torch.equal(policy.last_values[0, 0], before)
+
+
+def test_policy_writes_bounded_actions_and_epsilon_greedy_is_seeded():
+    env, td = _env_td(n=5, seed=1)
+    greedy = sarl.SARLPolicy()
+    out = greedy(td.clone())
+    act = out.get(("agents", "action"))
+    assert act.shape == (1, 5, 2) and torch.isfinite(act).all()
+    assert (act[..., 0] >= 0).all() and (act[..., 0] <= greedy.limits.v_max_mps + 1e-9).all()
+    assert torch.equal(greedy.last_index, greedy.last_values.argmax(-1))
+    a = sarl.SARLPolicy(network=greedy.network, epsilon=1.0, seed=7)
+    b = sarl.SARLPolicy(network=greedy.network, epsilon=1.0, seed=7)
+    a(td.clone()), b(td.clone())
+    assert torch.equal(a.last_index, b.last_index)
+    with pytest.raises(ValueError, match="epsilon=1.5"):
+        sarl.SARLPolicy(epsilon=1.5)

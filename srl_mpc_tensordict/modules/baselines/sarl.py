@@ -29,6 +29,8 @@ import math
 import torch
 from torch import nn
 
+from .heading import HolonomicBaseline
+
 SELF_DIM = 6  # (d_g, v_pref, θ', r, vx', vy') of the rotated row
 ROW_DIM = 13  # the rotated joint row: self (6) + neighbour (7)
 N_SPEEDS, N_HEADINGS = 5, 16
@@ -185,3 +187,108 @@ def lookahead(net: SARLValueNetwork, ego: torch.Tensor, neighbors: torch.Tensor,
     rows = rotate(nxt, nb)
     value = net(rows, m).squeeze(-1)  # (..., A)
     return reward(nxt, nb, m, dt) + gamma ** (dt * ego[..., 7:8]) * value
+
+
+def scene_states(scene, sensing_range_m: float | None, max_neighbors: int | None,
+                 v_pref: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """SARL's inputs for every robot of a :class:`~.heading.Scene`, decentralised (SPEC §9).
+
+    A robot's neighbours are the robots it senses (``geometry.sensing.sensed_robots``: bounding
+    disc within ``sensing_range_m``; parked and stopped robots with velocity 0) and every static
+    obstacle part (a known map), each a disc: robots about their reference point with their
+    circumscribed radius, obstacle parts about their bounding-box centre. The ``max_neighbors``
+    nearest (by gap between the discs) are kept (None = all).
+
+    Returns:
+        ``ego`` (E, N, 9), ``neighbors`` (E, N, H, 5), ``mask`` (E, N, H) bool, float64.
+    """
+    import numpy as np
+
+    from ...geometry.sensing import sensed_robots
+    from .heading import circumradius
+
+    pos = torch.from_numpy(scene.pos)
+    n_env, n = pos.shape[:2]
+    radius = torch.from_numpy(circumradius(scene.footprint))
+    vel = torch.from_numpy(scene.vel)
+    ego = torch.cat([pos, vel, radius[..., None], torch.from_numpy(scene.goal),
+                     torch.full((n_env, n, 1), float(v_pref), dtype=torch.float64),
+                     torch.from_numpy(scene.theta)[..., None]], -1)
+    robots = torch.cat([pos, vel, radius[..., None]], -1)  # (E, N, 5)
+    obs = scene.obstacles
+    if obs.shape[1]:
+        lo, hi = obs.min(-2), obs.max(-2)
+        centre = (lo + hi) / 2
+        r_obs = np.linalg.norm(obs - centre[..., None, :], axis=-1).max(-1)
+        parts = torch.cat([torch.from_numpy(centre), torch.zeros(n_env, obs.shape[1], 2,
+                           dtype=torch.float64), torch.from_numpy(r_obs)[..., None]], -1)
+    else:
+        parts = torch.zeros(n_env, 0, 5, dtype=torch.float64)
+    cand = torch.cat([robots, parts], 1)  # (E, N + M, 5)
+    seen = torch.cat([sensed_robots(pos, radius, sensing_range_m),
+                      torch.ones(n_env, n, parts.shape[1], dtype=torch.bool)], -1)  # (E, N, N+M)
+    gap = torch.cdist(pos, cand[..., :2]) - radius[..., None] - cand[:, None, :, 4]
+    gap = gap.masked_fill(~seen, float("inf"))
+    h = cand.shape[1] if max_neighbors is None else min(int(max_neighbors), cand.shape[1])
+    h = max(h, 1)
+    if cand.shape[1] == 0:
+        return ego, torch.zeros(n_env, n, 1, 5, dtype=torch.float64), torch.zeros(
+            n_env, n, 1, dtype=torch.bool)
+    order = gap.argsort(-1)[..., :h]  # nearest first
+    nb = torch.gather(cand[:, None].expand(n_env, n, *cand.shape[1:]), 2,
+                      order[..., None].expand(n_env, n, h, 5))
+    mask = torch.gather(seen, 2, order)
+    return ego, nb, mask
+
+
+class SARLPolicy(HolonomicBaseline):
+    """SARL as a controller: every robot takes the action of highest lookahead value
+    (ε-greedy while training) over its sensed neighbours; the holonomic velocity becomes (v, ω)
+    through the heading controller (keys: :class:`~.heading.HolonomicBaseline`).
+
+    Args:
+        limits: robot limits. network: the value network (default: fresh weights).
+        sensing_range_m: SPEC §9 range for other robots [m] (None = all).
+        max_neighbors: the nearest neighbours kept per robot (CrowdNav trains with 5 humans;
+            10 here, ours). v_pref: preferred speed [m/s]; gamma: discount; epsilon: ε of the
+            ε-greedy choice (0 = greedy); seed: its generator's seed.
+        **kwargs: :class:`~.heading.HolonomicBaseline` (pref_speed_mps, slow_radius_m, ...).
+
+    After a call, :attr:`last_values` holds the (E, N, 81) action values and
+    :attr:`last_index` the chosen action per robot.
+    """
+
+    def __init__(self, limits=None, *, network: SARLValueNetwork | None = None,
+                 sensing_range_m: float | None = 3.0, max_neighbors: int | None = 10,
+                 v_pref: float = 1.0, gamma: float = 0.9, epsilon: float = 0.0, seed: int = 0,
+                 **kwargs):
+        super().__init__(limits, **kwargs)
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"SARLPolicy: epsilon={epsilon} must be in [0, 1]")
+        if sensing_range_m is not None and not sensing_range_m > 0:
+            raise ValueError(f"SARLPolicy: sensing_range_m={sensing_range_m} must be > 0 or None")
+        if max_neighbors is not None and max_neighbors < 1:
+            raise ValueError(f"SARLPolicy: max_neighbors={max_neighbors} must be >= 1 or None")
+        self.network = (network if network is not None else SARLValueNetwork()).double()
+        self.sensing_range_m, self.max_neighbors = sensing_range_m, max_neighbors
+        self.v_pref, self.gamma, self.epsilon = float(v_pref), float(gamma), float(epsilon)
+        self.actions = action_space(self.v_pref, torch.float64)
+        self._gen = torch.Generator().manual_seed(int(seed))
+        self.last_values: torch.Tensor | None = None
+        self.last_index: torch.Tensor | None = None
+
+    def plan(self, scene):
+        ego, nb, mask = scene_states(scene, self.sensing_range_m, self.max_neighbors, self.v_pref)
+        with torch.no_grad():
+            values = lookahead(self.network, ego, nb, mask, self.actions, self.limits.dt_s,
+                               self.gamma)
+        index = values.argmax(-1)
+        if self.epsilon > 0:
+            explore = torch.rand(index.shape, generator=self._gen, dtype=torch.float64) < self.epsilon
+            random = torch.randint(0, N_ACTIONS, index.shape, generator=self._gen)
+            index = torch.where(explore, random, index)
+        # A robot at its goal stops (CrowdNav's reach_destination).
+        at_goal = torch.hypot(ego[..., 0] - ego[..., 5], ego[..., 1] - ego[..., 6]) < ego[..., 4]
+        index = torch.where(at_goal, torch.zeros_like(index), index)
+        self.last_values, self.last_index = values, index
+        return self.actions[index].numpy()
