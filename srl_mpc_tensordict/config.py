@@ -121,6 +121,11 @@ class Formulation:
             position noise each robot estimates online from what it senses (a sensed robot's
             position against the step its sensed velocity predicts; ``BrakeGuard.noise_sigma``;
             0 = off). Without sensing noise σ̂ = 0, so nothing changes.
+        guard_noise_filter: α of the guard's neighbour-position filter, in (0, 1] (1 = off):
+            once σ̂ > 0, each sensed position is blended, α·sensed + (1 − α)·predicted, with the
+            step its sensed velocity predicts from the last estimate (a constant-velocity
+            filter; ``BrakeGuard.filtered``). It assumes independent position noise between
+            steps; without sensing noise σ̂ = 0 and nothing changes.
         latency_max_steps: each robot estimates its own actuation latency, up to this many
             steps, from its applied velocity and its command history, and plans and guards from
             where its queued commands take it (``modules/latency.py``; 0 = off: the command is
@@ -167,6 +172,7 @@ class Formulation:
     guard_neighbor_model: str = "increments"
     latency_max_steps: int = LATENCY_MAX_STEPS
     guard_noise_k: float = 0.0
+    guard_noise_filter: float = 1.0
     sensing_range_m: float | None = SENSING_RANGE_M
 
     def __post_init__(self):
@@ -191,6 +197,9 @@ class Formulation:
                              "in [0, 1.5) rad")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
+        if not 0 < self.guard_noise_filter <= 1:
+            raise ValueError(f"Formulation: guard_noise_filter={self.guard_noise_filter} must be "
+                             "in (0, 1] (1 = off)")
         optional = ("static_d_safe_m", "static_d_safe_range_m")  # None = off
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
                      "guard_noise_k",
@@ -248,6 +257,7 @@ class Formulation:
             # a no-op without latency (bit-identical rollouts), so the literal reading has it too
             "latency_max_steps": LATENCY_MAX_STEPS,
             "guard_noise_k": 0.0,
+            "guard_noise_filter": 1.0,
             "sensing_range_m": SENSING_RANGE_M,
         }
         base.update(overrides)

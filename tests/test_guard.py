@@ -407,3 +407,43 @@ def test_noise_estimate_is_zero_without_noise_and_close_to_sigma_with_it():
         noisy[..., :2] += 0.1 * torch.randn(4, 10, 2, generator=gen, dtype=torch.float64)
         sigma = g.noise_sigma(noisy, vel, stopped)
     assert torch.allclose(sigma, torch.full_like(sigma, 0.1), atol=0.02), sigma
+
+
+def test_noise_filter_changes_nothing_without_noise_and_shrinks_the_error_with_it():
+    """``Formulation.guard_noise_filter``: bit-identical commands with exact sensing; with
+    N(0, σ²) position noise per axis, the filtered error is about sqrt(α / (2 − α)) of the raw
+    one for a robot at constant velocity (the steady state of the blend)."""
+    filt = make_controller("manual_mpc", guard_noise_filter=0.3)
+    plain = make_controller("manual_mpc")
+    runs = []
+    for ctrl in (filt, plain):
+        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=1000, **ctrl.env_kwargs())
+        td, acts = env.reset(), []
+        ctrl.reset()
+        for _ in range(30):
+            td = ctrl(td)
+            acts.append(td[K.ACTION].clone())
+            td = step_mdp(env.step(td))
+        runs.append(torch.stack(acts))
+    assert torch.equal(runs[0], runs[1])
+    g = BrakeGuard(LIM, noise_filter=0.3)
+    gen = torch.Generator().manual_seed(0)
+    s = torch.zeros(4, 10, 3, dtype=torch.float64)
+    s[..., 2] = torch.linspace(-3, 3, 10)
+    vel = torch.zeros(4, 10, 2, dtype=torch.float64)
+    vel[..., 0] = 1.0
+    stopped = torch.zeros(4, 10, dtype=torch.bool)
+    raw_err, filt_err = [], []
+    for t in range(300):
+        s = unicycle_step(s, vel, LIM.dt_s)
+        noisy = s.clone()
+        noisy[..., :2] += 0.1 * torch.randn(4, 10, 2, generator=gen, dtype=torch.float64)
+        out = g.filtered(noisy, vel, stopped, g.noise_sigma(noisy, vel, stopped))
+        assert torch.equal(out[..., 2], noisy[..., 2])  # headings as sensed
+        if t >= 50:
+            raw_err.append((noisy[..., :2] - s[..., :2]).square().sum(-1).mean())
+            filt_err.append((out[..., :2] - s[..., :2]).square().sum(-1).mean())
+    ratio = (torch.stack(filt_err).mean() / torch.stack(raw_err).mean()).sqrt().item()
+    assert ratio == pytest.approx((0.3 / 1.7) ** 0.5, abs=0.06), ratio
+    with pytest.raises(ValueError, match="noise_filter=0"):
+        BrakeGuard(LIM, noise_filter=0.0)

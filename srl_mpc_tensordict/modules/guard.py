@@ -100,6 +100,7 @@ class BrakeGuard(TensorDictModuleBase):
         noise_k: against robots, keep ``margin_m + noise_k · σ̂`` at the instants, σ̂ the
             position noise each robot estimates online from what it senses (``noise_sigma``;
             0 = off, exact sensing assumed).
+        noise_filter: α in (0, 1] of the neighbour-position filter (:meth:`filtered`; 1 = off).
     """
 
     @classmethod
@@ -111,11 +112,13 @@ class BrakeGuard(TensorDictModuleBase):
         return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m,
                     sensing_range_m=formulation.sensing_range_m,
                     neighbor_model=formulation.guard_neighbor_model,
-                    noise_k=formulation.guard_noise_k)]
+                    noise_k=formulation.guard_noise_k,
+                    noise_filter=formulation.guard_noise_filter)]
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
-                 tol_m: float = 1e-3, neighbor_model: str = "increments", noise_k: float = 0.0):
+                 tol_m: float = 1e-3, neighbor_model: str = "increments", noise_k: float = 0.0,
+                 noise_filter: float = 1.0):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
@@ -144,6 +147,9 @@ class BrakeGuard(TensorDictModuleBase):
         if not noise_k >= 0:
             raise ValueError(f"BrakeGuard: noise_k={noise_k} must be >= 0 (0 = off)")
         self.noise_k = float(noise_k)
+        if not 0 < noise_filter <= 1:
+            raise ValueError(f"BrakeGuard: noise_filter={noise_filter} must be in (0, 1] (1 = off)")
+        self.noise_filter = float(noise_filter)
         self.reset()
 
     def reset(self):
@@ -151,6 +157,7 @@ class BrakeGuard(TensorDictModuleBase):
         self._prev_state: torch.Tensor | None = None
         self._prev_stopped: torch.Tensor | None = None
         self._noise_var: torch.Tensor | None = None
+        self._filt: torch.Tensor | None = None
 
     def noise_sigma(self, state: torch.Tensor, vel: torch.Tensor,
                     stopped: torch.Tensor) -> torch.Tensor:
@@ -177,6 +184,26 @@ class BrakeGuard(TensorDictModuleBase):
         self._prev_state = state.clone()
         sigma = self._noise_var.sqrt()
         return torch.where(sigma < 1e-4, torch.zeros_like(sigma), sigma)
+
+    def filtered(self, state: torch.Tensor, vel: torch.Tensor, stopped: torch.Tensor,
+                 sigma: torch.Tensor) -> torch.Tensor:
+        """``state`` (B, N, 3) with each sensed position replaced by a constant-velocity
+        filter's estimate, α·sensed + (1 − α)·(last estimate moved one Euler step by the sensed
+        velocity), in the rows whose noise estimate ``sigma`` (B,) is > 0; other rows, and
+        robots that jumped over 1 m (a respawn) or stopped since the last call, are passed as
+        sensed. Headings are passed as sensed (the noise model moves positions only)."""
+        a = self.noise_filter
+        if self._filt is None or self._filt.shape != state.shape:
+            self._filt = state.clone()
+            return state
+        pred = _unicycle(self._filt, vel, self.limits.dt_s)[..., :2]
+        z = state[..., :2]
+        keep = ((z - pred).norm(dim=-1) < 1.0) & ~stopped
+        est = torch.where(keep[..., None], a * z + (1 - a) * pred, z)
+        out = state.clone()
+        out[..., :2] = torch.where((sigma > 0)[:, None, None], est, z)
+        self._filt = out.clone()
+        return out
 
     # ------------------------------------------------------------------ prediction
     def _rollout(self, s0, controls, goal, stopped) -> torch.Tensor:
@@ -252,6 +279,10 @@ class BrakeGuard(TensorDictModuleBase):
         stopped = (tensordict.get(K.ARRIVED).reshape(b, n) | tensordict.get(K.COLLIDED).reshape(b, n)).cpu()
         active = ~stopped
         lim = self.limits
+        if self.noise_k > 0 or self.noise_filter < 1:  # sensing noise, estimated online
+            sigma = self.noise_sigma(state, vel, stopped)
+            if self.noise_filter < 1:
+                state = self.filtered(state, vel, stopped, sigma)
         s_ego = state if ego_state is None else ego_state.detach().cpu().to(torch.float64)
         u_ego = vel if ego_velocity is None else torch.nan_to_num(
             ego_velocity.detach().cpu().to(torch.float64))
@@ -269,7 +300,7 @@ class BrakeGuard(TensorDictModuleBase):
         seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
         margin = torch.full((b,), self.margin_m, dtype=torch.float64)
         if self.noise_k > 0:
-            margin = margin + self.noise_k * self.noise_sigma(state, vel, stopped)
+            margin = margin + self.noise_k * sigma
         unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen, margin)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
