@@ -1,0 +1,130 @@
+"""RL-RVO's neighbour features against a direct scalar computation of the reference's formulas,
+sampled collision times and the cone's tangency."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from srl_mpc_tensordict.modules.baselines import rl_rvo
+
+
+def _wrap(a):
+    return a - 2 * math.pi if a > math.pi else (a + 2 * math.pi if a < -math.pi else a)
+
+
+def _ttc(rx, ry, vx, vy, r):
+    a, b, c = vx * vx + vy * vy, 2 * rx * vx + 2 * ry * vy, rx * rx + ry * ry - r * r
+    if c <= 0:
+        return 0.0
+    disc = b * b - 4 * a * c
+    if disc <= 0:
+        return math.inf
+    ts = [t for t in ((-b + math.sqrt(disc)) / (2 * a), (-b - math.sqrt(disc)) / (2 * a)) if t >= 0]
+    return min(ts) if ts else math.inf
+
+
+def _features_one(e, n, act, thr=5.0):
+    """One neighbour, scalar by scalar, as the reference's config_vo_circle2 (env_train)."""
+    x, y, vx, vy, r = e
+    mx, my, mvx, mvy, mr = n
+    mode = "vo" if mvx == 0 and mvy == 0 else "rvo"
+    d = math.hypot(x - mx, y - my)
+    real = d
+    if d <= r + mr:
+        d = r + mr
+    ang = math.atan2(my - y, mx - x)
+    half = math.asin((r + mr) / d)
+    left, right = _wrap(ang + half), _wrap(ang - half)
+    if mode == "vo":
+        apex, rvx, rvy = (mvx, mvy), act[0] - mvx, act[1] - mvy
+    else:
+        apex, rvx, rvy = ((vx + mvx) / 2, (vy + mvy) / 2), 2 * act[0] - mvx - vx, 2 * act[1] - mvy - vy
+    rel = (act[0] - apex[0], act[1] - apex[1])
+    cl = math.cos(left) * rel[1] - math.sin(left) * rel[0]
+    cr = math.cos(right) * rel[1] - math.sin(right) * rel[0]
+    t = math.inf
+    if cl <= 0 and cr >= 0:
+        t = _ttc(x - mx, y - my, rvx, rvy, r + mr)
+        if not t < thr:
+            t = math.inf
+    return [apex[0], apex[1], math.cos(left), math.sin(left), math.cos(right), math.sin(right),
+            real - mr, 1 / (t + 0.2)]
+
+
+def _scene(seed=0, b=6, h=7):
+    g = np.random.default_rng(seed)
+    ego = np.concatenate([g.uniform(0, 10, (b, 2)), g.uniform(-1, 1, (b, 2)),
+                          g.uniform(0.1, 0.4, (b, 1))], -1)
+    nb = np.concatenate([g.uniform(0, 10, (b, h, 2)), g.uniform(-1, 1, (b, h, 2)),
+                         g.uniform(0.1, 0.4, (b, h, 1))], -1)
+    nb[:, :2, 2:4] = 0.0  # two static neighbours per robot (VO apex)
+    nb[:, 2, :2] = ego[:, :2] + 0.2  # one overlapping neighbour (a collision)
+    # aim the action at the first moving neighbour, so some cones hold it
+    act = (nb[:, 3, :2] - ego[:, :2]) / np.linalg.norm(nb[:, 3, :2] - ego[:, :2], axis=-1,
+                                                        keepdims=True)
+    return ego, nb, act
+
+
+def test_features_match_the_reference_formulas_neighbour_by_neighbour():
+    ego, nb, act = _scene()
+    out = rl_rvo.rvo_features(torch.tensor(ego), torch.tensor(nb), torch.tensor(act))
+    assert out["features"].shape == (6, 7, 8)
+    inside = 0
+    for i in range(6):
+        for j in range(7):
+            want = _features_one(ego[i], nb[i, j], act[i])
+            assert out["features"][i, j].tolist() == pytest.approx(want, abs=1e-9), (i, j)
+            inside += bool(out["in_cone"][i, j])
+    assert inside >= 3  # the test does reach the time-to-collision branch
+    assert out["collision"][:, 2].all() and (out["distance"][:, 2] < 0.4).all()
+    # The observation's default action is 0, as in the reference's config_vo_observe.
+    zero = rl_rvo.rvo_features(torch.tensor(ego), torch.tensor(nb))["features"]
+    assert zero[0, 4].tolist() == pytest.approx(_features_one(ego[0], nb[0, 4], (0.0, 0.0)))
+
+
+def test_time_to_collision_equals_the_first_sampled_contact():
+    g = np.random.default_rng(1)
+    for _ in range(50):
+        rel_p, rel_v, rad = g.uniform(-3, 3, 2), g.uniform(-2, 2, 2), g.uniform(0.2, 0.8)
+        t = rl_rvo.time_to_collision(torch.tensor(rel_p), torch.tensor(rel_v),
+                                     torch.tensor(rad)).item()
+        ts = np.linspace(0, 20, 200001)
+        hit = np.linalg.norm(rel_p + ts[:, None] * rel_v, axis=-1) <= rad
+        if np.linalg.norm(rel_p) <= rad:
+            assert t == 0.0
+        elif hit.any():
+            assert t == pytest.approx(ts[hit.argmax()], abs=2e-4)
+        else:
+            assert t > 20  # never within 20 s (∞, or a contact later than the sampled window)
+
+
+def test_cone_edges_are_tangent_to_the_combined_disc():
+    ego, nb, _ = _scene(seed=2)
+    f = rl_rvo.rvo_features(torch.tensor(ego), torch.tensor(nb))["features"].numpy()
+    for i in range(6):
+        for j in range(7):
+            d = nb[i, j, :2] - ego[i, :2]
+            rr = ego[i, 4] + nb[i, j, 4]
+            if np.linalg.norm(d) <= rr:
+                continue  # overlapping: the cone is a half-plane
+            for c, s in (f[i, j, 2:4], f[i, j, 4:6]):
+                # distance from the neighbour's centre to the edge's line through the robot
+                assert abs(c * d[1] - s * d[0]) == pytest.approx(rr, abs=1e-9)
+
+
+def test_most_urgent_keeps_the_reference_order_and_pads():
+    ego, nb, act = _scene(seed=3)
+    out = rl_rvo.rvo_features(torch.tensor(ego), torch.tensor(nb), torch.tensor(act))
+    mask = torch.ones(6, 7, dtype=torch.bool)
+    mask[:, -1] = False
+    kept, m = rl_rvo.most_urgent(out["features"], mask, keep=5)
+    for i in range(6):
+        rows = [out["features"][i, j].tolist() for j in range(6)]
+        rows.sort(key=lambda x: (-x[7], x[6]))
+        assert torch.allclose(kept[i], torch.tensor(rows[:5], dtype=kept.dtype))
+    assert m.all()
+    kept, m = rl_rvo.most_urgent(out["features"][:, :2], mask[:, :2], keep=5)
+    assert kept.shape == (6, 5, 8) and m.sum(-1).tolist() == [2] * 6
+    assert (kept[:, 2:] == 0).all()
