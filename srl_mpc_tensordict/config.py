@@ -120,7 +120,8 @@ class Formulation:
         guard_noise_k: against other robots the guard keeps guard_margin_m + k·σ̂, σ̂ the
             position noise each robot estimates online from what it senses (a sensed robot's
             position against the step its sensed velocity predicts; ``BrakeGuard.noise_sigma``;
-            0 = off). Without sensing noise σ̂ = 0, so nothing changes.
+            0 = off). With ``guard_noise_filter`` α < 1, σ̂ is that of the filtered positions,
+            σ̂·√(α / (2 − α)). Without sensing noise σ̂ = 0, so nothing changes.
         guard_noise_filter: α of the guard's neighbour-position filter, in (0, 1] (1 = off):
             once σ̂ > 0, each sensed position is blended, α·sensed + (1 − α)·predicted, with the
             step its sensed velocity predicts from the last estimate (a constant-velocity

@@ -300,7 +300,9 @@ class BrakeGuard(TensorDictModuleBase):
         seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
         margin = torch.full((b,), self.margin_m, dtype=torch.float64)
         if self.noise_k > 0:
-            margin = margin + self.noise_k * sigma
+            # σ̂ of the positions the guard uses: the filter's steady-state error where it runs
+            eff = math.sqrt(self.noise_filter / (2 - self.noise_filter))
+            margin = margin + self.noise_k * eff * sigma
         unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen, margin)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
