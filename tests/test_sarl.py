@@ -191,3 +191,68 @@ def test_policy_writes_bounded_actions_and_epsilon_greedy_is_seeded():
     assert torch.equal(a.last_index, b.last_index)
     with pytest.raises(ValueError, match="epsilon=1.5"):
         sarl.SARLPolicy(epsilon=1.5)
+
+
+def _transitions(b=8, h=4, seed=0):
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict({
+        "rows": torch.randn(b, h, 13, generator=g), "mask": torch.rand(b, h, generator=g) > 0.3,
+        "next": TensorDict({
+            "rows": torch.randn(b, h, 13, generator=g),
+            "mask": torch.rand(b, h, generator=g) > 0.3,
+            "reward": torch.randn(b, 1, generator=g),
+            "done": torch.zeros(b, 1, dtype=torch.bool),
+            "terminated": torch.zeros(b, 1, dtype=torch.bool)}, [b])}, [b])
+    td["mask"][:, 0] = True
+    td["next", "mask"][:, 0] = True
+    td["next", "terminated"][::3] = True
+    td["next", "done"][::3] = True
+    return td
+
+
+def test_td_targets_are_reward_plus_discounted_target_value_and_zero_after_the_end():
+    from torchrl.objectives import HardUpdate
+
+    torch.manual_seed(0)
+    net = sarl.SARLValueNetwork()
+    loss = sarl.SARLValueLoss(net, gamma=0.9, dt=0.1, v_pref=1.0)
+    td = _transitions()
+    # Move the online weights away from the target copy: the target must use the copy.
+    target_net = sarl.SARLValueNetwork()
+    target_net.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        for p in loss.value_network_params.values(True, True):
+            p.add_(0.3)
+    nxt = td["next"]
+    with torch.no_grad():
+        v_next = target_net(nxt["rows"], nxt["mask"])
+    want = nxt["reward"] + 0.9 ** 0.1 * (~nxt["terminated"]).float() * v_next
+    got = loss._value_estimator.value_estimate(
+        td.clone(False), target_params=loss.target_value_network_params)
+    assert torch.allclose(got, want, atol=1e-6)
+    out = loss(td)
+    with torch.no_grad(), loss.value_network_params.to_module(loss.value_network):
+        v = loss.value_network(td.select("rows", "mask").clone())["state_value"]
+    assert out["loss_value"].item() == pytest.approx(((v - want) ** 2).mean().item(), rel=1e-5)
+    # HardUpdate copies the online weights into the target.
+    HardUpdate(loss, value_network_update_interval=1).step()
+    for a, b in zip(loss.value_network_params.values(True, True),
+                    loss.target_value_network_params.values(True, True)):
+        assert torch.equal(a.data, b.data)
+
+
+def test_value_regression_fits_a_fixed_batch():
+    torch.manual_seed(0)
+    loss = sarl.SARLValueLoss(sarl.SARLValueNetwork())
+    td = _transitions(b=32)
+    opt = torch.optim.SGD(loss.parameters(), lr=0.01, momentum=0.9)
+    first = None
+    for _ in range(200):
+        out = loss(td)
+        opt.zero_grad()
+        out["loss_value"].backward()
+        opt.step()
+        first = first if first is not None else out["loss_value"].item()
+    assert out["loss_value"].item() < 0.1 * first

@@ -28,6 +28,7 @@ import math
 
 import torch
 from torch import nn
+from torchrl.objectives import LossModule
 
 from .heading import HolonomicBaseline
 
@@ -292,3 +293,62 @@ class SARLPolicy(HolonomicBaseline):
         index = torch.where(at_goal, torch.zeros_like(index), index)
         self.last_values, self.last_index = values, index
         return self.actions[index].numpy()
+
+
+# ---------------------------------------------------------------------- training (TorchRL parts)
+ROWS, MASK, STATE_VALUE = "rows", "mask", "state_value"
+
+
+class _ValueOfRows(nn.Module):
+    def __init__(self, net: SARLValueNetwork):
+        super().__init__()
+        self.net = net
+
+    def forward(self, rows: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.net(rows, mask)
+
+
+def value_module(net: SARLValueNetwork):
+    """``net`` as a ``TensorDictModule``: ``rows`` (B, H, 13), ``mask`` (B, H) → ``state_value``
+    (B, 1)."""
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(_ValueOfRows(net), in_keys=[ROWS, MASK], out_keys=[STATE_VALUE])
+
+
+class SARLValueLoss(LossModule):
+    """TD(0) regression of SARL's state value, CrowdNav's RL stage: MSE between V(s) and
+    r + γ̄·(1 − terminated)·V_target(s′), with γ̄ = γ^{Δt·v_pref} and a target network that
+    ``torchrl.objectives.HardUpdate`` copies every so often (CrowdNav: every 50 episodes).
+
+    ``DQNLoss`` does not fit: it regresses the action value Q(s, a) of the action taken, read from
+    an action-value head, where SARL learns the state value V(s) and gets its action values from
+    the one-step lookahead (:func:`lookahead`). The target is TorchRL's ``TD0Estimator``.
+
+    Input tensordict, batch [B]: ``rows`` (B, H, 13), ``mask`` (B, H) and under ``"next"`` the
+    same for s′ plus ``reward``, ``done``, ``terminated`` (B, 1). Output: ``loss_value`` and the
+    ``value_target`` it regressed to.
+
+    Args:
+        net: the value network; gamma: CrowdNav's γ (0.9); dt [s], v_pref [m/s].
+    """
+
+    def __init__(self, net: SARLValueNetwork, gamma: float = 0.9, dt: float = 0.1,
+                 v_pref: float = 1.0):
+        super().__init__()
+        from torchrl.objectives.value import TD0Estimator
+
+        self.convert_to_functional(value_module(net), "value_network", create_target_params=True)
+        self.discount = float(gamma) ** (float(dt) * float(v_pref))
+        self._value_estimator = TD0Estimator(gamma=self.discount, value_network=self.value_network)
+
+    def forward(self, tensordict):
+        from tensordict import TensorDict
+
+        td = tensordict.clone(False)
+        target = self._value_estimator.value_estimate(
+            td, target_params=self.target_value_network_params).detach()
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            value = self.value_network(td.select(ROWS, MASK).clone(False)).get(STATE_VALUE)
+        loss = torch.nn.functional.mse_loss(value, target)
+        return TensorDict({"loss_value": loss, "value_target": target.mean()}, [])
