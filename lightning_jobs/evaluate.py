@@ -123,6 +123,7 @@ def run_cell(args: dict, name: str, n: int):
                    perturbation=args["perturbation"], level=args["level"],
                    record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
     s = res.summary
+    has_lambda = name in MPC_CONTROLLERS  # (the env carries a λ for every controller)
     name = s["controller"] = label(args, name)
     s["wall_s"] = round(time.time() - t0, 1)
     print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
@@ -130,6 +131,14 @@ def run_cell(args: dict, name: str, n: int):
           f"ctrl {s['ctrl_ms_mean']:.3f} ms/robot  ({s['wall_s']:.0f} s)", flush=True)
     out = Path(args["out"])
     gifs = [save_gif(fr, out / f"{name}_N{n}_ep{ep}.gif", every=3) for ep, fr in res.frames.items()]
+    # λ over the recorded episodes (MPC controllers): how the adaptation moves in a crowd.
+    from srl_mpc_tensordict.evaluation.plots import lambda_over_episode
+
+    for ep, fr in (res.frames.items() if has_lambda else ()):
+        plot = lambda_over_episode(fr, out / f"{name}_N{n}_ep{ep}_lambda.png",
+                                   f"{name}, N = {n}, seed {args['seed']}, episode {ep}")
+        if plot is not None:
+            gifs.append(plot)
     return s, gifs
 
 
@@ -207,7 +216,7 @@ def main(argv=None):
                                     if isinstance(v, (int, float)) and k not in ("robots", "seed")},
                                    step=int(n))
                 for g in gifs:
-                    mlflow.log_artifact(str(g), "gifs")
+                    mlflow.log_artifact(str(g), "lambda" if Path(g).suffix == ".png" else "gifs")
             pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
             write_csv(rows + pending, out / "results.csv", extra=extra)
         if pool is not None:

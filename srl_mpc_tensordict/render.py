@@ -24,6 +24,8 @@ def frame_from_td(td, world: int = 0) -> dict:
     }
     if K.PLAN_STATES in td.keys(True):
         frame["plan"] = get(K.PLAN_STATES).double()
+    if K.MPC_PARAMS in td.keys(True):
+        frame["mpc_params"] = get(K.MPC_PARAMS).double()  # (N, 3) λ = (w_p, w_u, d_safe)
     if "obstacles" in td.keys():
         frame["obstacles"] = td.get(K.OBSTACLE_VERTICES)[world].detach().cpu().double()
     return frame

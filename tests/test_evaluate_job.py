@@ -127,3 +127,14 @@ def test_mlflow_metrics_chart_across_n_and_the_table_is_logged(tmp_path):
     data = json.loads((tmp_path / "dl" / "results_table.json").read_text())
     assert data["columns"] and len(data["data"]) == 2
     assert data["data"][0][data["columns"].index("robots")] == 2
+
+
+def test_recorded_episodes_get_a_lambda_plot(tmp_path):
+    from PIL import Image
+
+    main(["--controllers", "manual_mpc", "orca", "--robots", "3", "--out", str(tmp_path),
+          "--episodes", "1", "--gifs", "1", "--no-mlflow", "--threads", "1", "--seed", "100"])
+    plot = tmp_path / "manual_mpc_N3_ep0_lambda.png"
+    assert plot.is_file() and Image.open(plot).size[0] > 500
+    assert (tmp_path / "manual_mpc_N3_ep0.gif").is_file()
+    assert not (tmp_path / "orca_N3_ep0_lambda.png").exists()  # no λ without an MPC

@@ -83,3 +83,34 @@ def success_vs_level(rows: list[dict], path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def lambda_over_episode(frames: list[dict], path: str | Path, title: str = "") -> Path | None:
+    """λ = (w_p, w_u, d_safe) of every robot over one recorded episode (one panel each; a line
+    per robot, drawn until it arrives or stops), from frames with ``mpc_params`` (N, 3). None when
+    the frames carry no λ (controllers without an MPC)."""
+    import numpy as np
+
+    if not frames or "mpc_params" not in frames[0]:
+        return None
+    plt = _plt()
+    lam = np.stack([f["mpc_params"].numpy() for f in frames])  # (T, N, 3)
+    done = np.stack([(f["arrived"] | f["collided"]).numpy() for f in frames])  # (T, N)
+    t = np.arange(len(frames)) * 0.1
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.0))
+    for k, (ax, name) in enumerate(zip(axes, ("w_p", "w_u", "d_safe [m]"))):
+        for i in range(lam.shape[1]):
+            y = np.where(done[:, i], np.nan, lam[:, i, k])
+            ax.plot(t, y, lw=0.8, alpha=0.7)
+        ax.set_xlabel("t [s]")
+        ax.set_title(name, fontsize=9)
+        ax.grid(alpha=0.3)
+        if k < 2:
+            ax.set_yscale("log")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
