@@ -374,24 +374,25 @@ def test_neighbour_models_that_cover_speeding_up_keep_an_accelerating_crowd_apar
     assert covered.min() >= 0.02 - 1e-9
 
 
+def _commands(ctrl, steps: int = 30) -> torch.Tensor:
+    """(steps, B, N, 2) commands of ``ctrl`` on two validation worlds of 8 robots."""
+    env = make_env("random_polygon", n_robots=8, num_envs=2, seed=1000, **ctrl.env_kwargs())
+    td, acts = env.reset(), []
+    ctrl.reset()
+    for _ in range(steps):
+        td = ctrl(td)
+        acts.append(td[K.ACTION].clone())
+        td = step_mdp(env.step(td))
+    return torch.stack(acts)
+
+
 def test_noise_estimate_is_zero_without_noise_and_close_to_sigma_with_it():
     """The guard's online σ̂ (``BrakeGuard.noise_sigma``): 0 for exact sensing (so a noise-aware
     guard changes nothing), about σ for positions with N(0, σ²) noise per axis."""
     from srl_mpc_tensordict.envs.perturbations import make_perturbation
 
     exact = make_controller("manual_mpc", guard_noise_k=3.0)
-    plain = make_controller("manual_mpc")
-    runs = []
-    for ctrl in (exact, plain):
-        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=1000, **ctrl.env_kwargs())
-        td, acts = env.reset(), []
-        ctrl.reset()
-        for _ in range(30):
-            td = ctrl(td)
-            acts.append(td[K.ACTION].clone())
-            td = step_mdp(env.step(td))
-        runs.append(torch.stack(acts))
-    assert torch.equal(runs[0], runs[1])
+    assert torch.equal(_commands(exact), _commands(make_controller("manual_mpc")))
     guard = next(m for m in exact.modules() if isinstance(m, BrakeGuard))
     assert float(guard._noise_var.max()) < 1e-8
     # synthetic: robots drive straight at 1 m/s, observed with σ = 0.1 m
@@ -414,18 +415,7 @@ def test_noise_filter_changes_nothing_without_noise_and_shrinks_the_error_with_i
     N(0, σ²) position noise per axis, the filtered error is about sqrt(α / (2 − α)) of the raw
     one for a robot at constant velocity (the steady state of the blend)."""
     filt = make_controller("manual_mpc", guard_noise_filter=0.3)
-    plain = make_controller("manual_mpc")
-    runs = []
-    for ctrl in (filt, plain):
-        env = make_env("random_polygon", n_robots=8, num_envs=2, seed=1000, **ctrl.env_kwargs())
-        td, acts = env.reset(), []
-        ctrl.reset()
-        for _ in range(30):
-            td = ctrl(td)
-            acts.append(td[K.ACTION].clone())
-            td = step_mdp(env.step(td))
-        runs.append(torch.stack(acts))
-    assert torch.equal(runs[0], runs[1])
+    assert torch.equal(_commands(filt), _commands(make_controller("manual_mpc")))
     g = BrakeGuard(LIM, noise_filter=0.3)
     gen = torch.Generator().manual_seed(0)
     s = torch.zeros(4, 10, 3, dtype=torch.float64)
