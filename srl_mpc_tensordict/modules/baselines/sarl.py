@@ -270,16 +270,18 @@ class SARLPolicy(HolonomicBaseline):
             raise ValueError(f"SARLPolicy: sensing_range_m={sensing_range_m} must be > 0 or None")
         if max_neighbors is not None and max_neighbors < 1:
             raise ValueError(f"SARLPolicy: max_neighbors={max_neighbors} must be >= 1 or None")
-        self.network = (network if network is not None else SARLValueNetwork()).double()
+        # float32: twice as fast as float64 on the CPU, and the values only rank actions.
+        self.network = (network if network is not None else SARLValueNetwork()).float()
         self.sensing_range_m, self.max_neighbors = sensing_range_m, max_neighbors
         self.v_pref, self.gamma, self.epsilon = float(v_pref), float(gamma), float(epsilon)
-        self.actions = action_space(self.v_pref, torch.float64)
+        self.actions = action_space(self.v_pref, torch.float32)
         self._gen = torch.Generator().manual_seed(int(seed))
         self.last_values: torch.Tensor | None = None
         self.last_index: torch.Tensor | None = None
 
     def plan(self, scene):
         ego, nb, mask = scene_states(scene, self.sensing_range_m, self.max_neighbors, self.v_pref)
+        ego, nb = ego.float(), nb.float()
         with torch.no_grad():
             values = lookahead(self.network, ego, nb, mask, self.actions, self.limits.dt_s,
                                self.gamma)
@@ -292,7 +294,7 @@ class SARLPolicy(HolonomicBaseline):
         at_goal = torch.hypot(ego[..., 0] - ego[..., 5], ego[..., 1] - ego[..., 6]) < ego[..., 4]
         index = torch.where(at_goal, torch.zeros_like(index), index)
         self.last_values, self.last_index = values, index
-        return self.actions[index].numpy()
+        return self.actions[index].double().numpy()
 
 
 # ---------------------------------------------------------------------- training (TorchRL parts)
