@@ -195,11 +195,19 @@ class BrakeGuard(TensorDictModuleBase):
         a = self.noise_filter
         if self._filt is None or self._filt.shape != state.shape:
             self._filt = state.clone()
+            self._still = torch.zeros(state.shape[:2], dtype=torch.float64)
             return state
         pred = _unicycle(self._filt, vel, self.limits.dt_s)[..., :2]
         z = state[..., :2]
-        keep = ((z - pred).norm(dim=-1) < 1.0) & ~stopped
-        est = torch.where(keep[..., None], a * z + (1 - a) * pred, z)
+        keep = (z - pred).norm(dim=-1) < 1.0
+        # A stopped robot does not move: its estimate is the mean of what was sensed since it
+        # stopped (weight min(α, 1/(n + 1)) after n steps), which converges to where it is.
+        self._still = torch.where(stopped & keep, self._still + 1, torch.zeros_like(self._still))
+        w = torch.where(stopped, torch.clamp(1.0 / (self._still + 1), max=1.0).clamp(max=a)
+                        .where(self._still > 0, torch.ones_like(self._still)),
+                        torch.full_like(self._still, a))
+        w = torch.where(keep, w, torch.ones_like(w))
+        est = w[..., None] * z + (1 - w[..., None]) * pred
         out = state.clone()
         out[..., :2] = torch.where((sigma > 0)[:, None, None], est, z)
         self._filt = out.clone()
