@@ -156,8 +156,12 @@ def main(argv=None):
         raise SystemExit(f"evaluate.py: --label={args.label!r} needs --w-p, --w-u or --d-safe")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
-    from srl_mpc_tensordict.evaluation.tables import (current_commit, read_csv, results_markdown,
-                                                      write_csv)
+    from srl_mpc_tensordict.evaluation.tables import (
+        current_commit,
+        read_csv,
+        results_markdown,
+        write_csv,
+    )
     from srl_mpc_tensordict.tracking import start_run
 
     commit = current_commit()  # the code that runs, not the one checked out when it ends

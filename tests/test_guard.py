@@ -389,7 +389,6 @@ def _commands(ctrl, steps: int = 30) -> torch.Tensor:
 def test_noise_estimate_is_zero_without_noise_and_close_to_sigma_with_it():
     """The guard's online σ̂ (``BrakeGuard.noise_sigma``): 0 for exact sensing (so a noise-aware
     guard changes nothing), about σ for positions with N(0, σ²) noise per axis."""
-    from srl_mpc_tensordict.envs.perturbations import make_perturbation
 
     exact = make_controller("manual_mpc", guard_noise_k=3.0)
     assert torch.equal(_commands(exact), _commands(make_controller("manual_mpc")))

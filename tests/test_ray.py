@@ -5,8 +5,8 @@ import torch
 
 from srl_mpc_tensordict.training.config import TrainConfig
 
-TINY = dict(frames=2000, frames_per_batch=200, minibatch=100, num_envs=2, n_robots=4,
-            val_every=0, collector="ray", workers=2)
+TINY = {"frames": 2000, "frames_per_batch": 200, "minibatch": 100, "num_envs": 2,
+        "n_robots": 4, "val_every": 0, "collector": "ray", "workers": 2}
 
 
 def test_ray_collector_is_a_named_option_with_a_clear_error_without_ray(monkeypatch):

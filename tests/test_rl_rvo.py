@@ -32,8 +32,7 @@ def _features_one(e, n, act, thr=5.0):
     mode = "vo" if mvx == 0 and mvy == 0 else "rvo"
     d = math.hypot(x - mx, y - my)
     real = d
-    if d <= r + mr:
-        d = r + mr
+    d = max(r + mr, d)
     ang = math.atan2(my - y, mx - x)
     half = math.asin((r + mr) / d)
     left, right = _wrap(ang + half), _wrap(ang - half)

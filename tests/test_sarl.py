@@ -141,7 +141,7 @@ def test_neighbours_are_the_sensed_robots_and_the_obstacle_parts_nearest_first()
 
     from srl_mpc_tensordict.modules.baselines.heading import circumradius
 
-    env, td = _env_td(n=8, seed=3)
+    _, td = _env_td(n=8, seed=3)
     scene, _ = sarl.SARLPolicy().scene(td)
     ego, nb, mask = sarl.scene_states(scene, 3.0, None)
     r, pos, obs = circumradius(scene.footprint)[0], scene.pos[0], scene.obstacles[0]
@@ -164,7 +164,7 @@ def test_a_robot_outside_the_sensing_range_does_not_change_the_action():
 
     torch.manual_seed(0)
     policy = sarl.SARLPolicy(sensing_range_m=3.0)
-    env, td = _env_td(n=6, seed=5)
+    _, td = _env_td(n=6, seed=5)
     scene, _ = policy.scene(td)
     far = [j for j in range(1, 6) if np.linalg.norm(scene.pos[0, j] - scene.pos[0, 0])
            - np.linalg.norm(scene.footprint[0, j], axis=-1).max() > 3.5]
@@ -178,7 +178,7 @@ def test_a_robot_outside_the_sensing_range_does_not_change_the_action():
 
 
 def test_policy_writes_bounded_actions_and_epsilon_greedy_is_seeded():
-    env, td = _env_td(n=5, seed=1)
+    _, td = _env_td(n=5, seed=1)
     greedy = sarl.SARLPolicy()
     out = greedy(td.clone())
     act = out.get(("agents", "action"))

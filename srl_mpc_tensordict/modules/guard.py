@@ -384,7 +384,7 @@ class BrakeGuard(TensorDictModuleBase):
         if not len(flat):
             return unsafe
         width = max(x.shape[-2] for x in body_a + body_b)
-        pad = lambda x: torch.cat([x, x[:, -1:].expand(-1, width - x.shape[1], -1)], 1)  # noqa: E731
+        pad = lambda x: torch.cat([x, x[:, -1:].expand(-1, width - x.shape[1], -1)], 1)
         ba, bb = torch.cat([pad(x) for x in body_a]), torch.cat([pad(x) for x in body_b])
         a0, a1, c0, c1 = torch.cat(a0), torch.cat(a1), torch.cat(c0), torch.cat(c1)
         # The margin at the control instants (each step's end) ...

@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+from typing import Self
 
 _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -40,7 +41,7 @@ class GracefulStop:
         self.requested = signal.Signals(signum).name
         print(f"\n{self.requested}: {self.message}", file=sys.stderr, flush=True)
 
-    def __enter__(self) -> "GracefulStop":
+    def __enter__(self) -> Self:
         if threading.current_thread() is threading.main_thread():
             for sig in _STOP_SIGNALS:
                 self._previous[sig] = signal.signal(sig, self._handle)

@@ -91,7 +91,7 @@ def rvo_features(ego: torch.Tensor, neighbors: torch.Tensor, action: torch.Tenso
     rel_v = torch.where(static[..., None], act - w, 2 * act - w - v)
     # Inside the cone: the reference's between_vector (left × rel ≤ 0 and right × rel ≥ 0).
     rel = act - apex
-    cross = lambda ang: torch.cos(ang) * rel[..., 1] - torch.sin(ang) * rel[..., 0]  # noqa: E731
+    cross = lambda ang: torch.cos(ang) * rel[..., 1] - torch.sin(ang) * rel[..., 0]
     inside = (cross(left) <= 0) & (cross(right) >= 0)
     t = time_to_collision(p - q, rel_v, r + rj)
     in_cone = inside & (t < ctime_threshold)
