@@ -239,3 +239,18 @@ def test_sigterm_stops_cleanly_marks_the_run_killed_and_resumes_without_duplicat
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/frames")]
     assert len(steps) == len(set(steps)), f"duplicate metric steps after the resume: {sorted(steps)}"
     assert max(steps) > stopped_batches
+
+
+def test_one_stop_delivered_twice_is_one_request_and_a_later_signal_stops_at_once():
+    from srl_mpc_tensordict.training.stopping import GracefulStop
+
+    with GracefulStop(repeat_s=0.5) as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)  # `timeout make run`: the group's and make's
+        time.sleep(0.05)
+        assert stop.requested == "SIGTERM"
+        time.sleep(0.6)
+        with pytest.raises(KeyboardInterrupt, match="second SIGINT"):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored

@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Self
 
 _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -26,19 +27,27 @@ _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 class GracefulStop:
     """Context manager: the first SIGTERM / SIGINT sets :attr:`requested` (the signal's name);
-    the second raises ``KeyboardInterrupt``. Previous handlers are restored on exit. A no-op off
-    the main thread (where Python cannot install signal handlers)."""
+    a second one at least ``repeat_s`` seconds later raises ``KeyboardInterrupt``. Signals within
+    ``repeat_s`` of the first are the same request: one stop often arrives twice (``timeout make
+    run``: ``timeout`` signals the process group, and make passes SIGTERM on to its children).
+    Previous handlers are restored on exit. A no-op off the main thread (where Python cannot
+    install signal handlers)."""
 
     def __init__(self, message: str = "finishing the current batch, then checkpoint and stop "
-                                      "(signal again to stop at once)"):
+                                      "(signal again to stop at once)", repeat_s: float = 2.0):
         self.message = message
+        self.repeat_s = float(repeat_s)
         self.requested: str | None = None
+        self._first: float | None = None
         self._previous: dict = {}
 
     def _handle(self, signum, frame):
+        now = time.monotonic()
         if self.requested is not None:
+            if now - self._first < self.repeat_s:
+                return  # the same stop, delivered twice
             raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
-        self.requested = signal.Signals(signum).name
+        self.requested, self._first = signal.Signals(signum).name, now
         print(f"\n{self.requested}: {self.message}", file=sys.stderr, flush=True)
 
     def __enter__(self) -> Self:
