@@ -203,10 +203,8 @@ class BrakeGuard(TensorDictModuleBase):
         # A stopped robot does not move: its estimate is the mean of what was sensed since it
         # stopped (weight min(α, 1/(n + 1)) after n steps), which converges to where it is.
         self._still = torch.where(stopped & keep, self._still + 1, torch.zeros_like(self._still))
-        w = torch.where(stopped, torch.clamp(1.0 / (self._still + 1), max=1.0).clamp(max=a)
-                        .where(self._still > 0, torch.ones_like(self._still)),
-                        torch.full_like(self._still, a))
-        w = torch.where(keep, w, torch.ones_like(w))
+        w = torch.where(stopped, (1.0 / (self._still + 1)).clamp(max=a), a)
+        w = torch.where(keep, w, 1.0)  # a jump (respawn): take what is sensed
         est = w[..., None] * z + (1 - w[..., None]) * pred
         out = state.clone()
         out[..., :2] = torch.where((sigma > 0)[:, None, None], est, z)
