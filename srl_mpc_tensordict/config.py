@@ -341,6 +341,10 @@ class RewardConfig:
     progress: float = 0.0
     barrier: str = "own"
     timeout: float = 0.0
+    stall: float = 0.0
+    world_stall: float = 0.0
+    stall_speed_mps: float = 0.05
+    stall_steps: int = 10
 
     def __post_init__(self):
         check_field_types("RewardConfig", self)
@@ -350,8 +354,13 @@ class RewardConfig:
         if not 0 < self.d_safe_min_m < self.d_safe_max_m:
             raise ValueError(f"RewardConfig: need 0 < d_safe_min_m={self.d_safe_min_m} < "
                              f"d_safe_max_m={self.d_safe_max_m}")
-        if self.timeout < 0:
-            raise ValueError(f"RewardConfig: timeout={self.timeout} must be >= 0 (a penalty)")
+        for name in ("timeout", "stall", "world_stall"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RewardConfig: {name}={getattr(self, name)} must be >= 0 "
+                                 "(a penalty)")
+        if not self.stall_speed_mps > 0 or self.stall_steps < 1:
+            raise ValueError(f"RewardConfig: need stall_speed_mps={self.stall_speed_mps} > 0 "
+                             f"and stall_steps={self.stall_steps} >= 1")
 
 
 # What a field annotated ``int`` / ``float`` / ``bool`` / ``str`` accepts, and how to name it.

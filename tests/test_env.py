@@ -292,6 +292,36 @@ def test_timeout_penalty_only_in_training_and_only_once():
             assert rewards[3] == pytest.approx(-0.05)  # the respawned robot starts a new count
 
 
+def test_stall_rewards_count_slow_steps_and_charge_the_whole_world():
+    """A robot held still is stalled from its ``stall_steps``-th slow step on: it pays ``stall``
+    per step and every active robot of its world pays ``world_stall``, the moving one too (the
+    rewards are compared with the paper's on the same actions)."""
+    from srl_mpc_tensordict.config import RewardConfig
+
+    robots = [{"start": [1, 5, 0], "goal": [9, 5], "footprint": SQ},
+              {"start": [5, 1, 1.5708], "goal": [5, 9], "footprint": SQ}]
+    action = torch.tensor([[0.0, 0.0], [0.5, 0.0]])  # robot 0 stands, robot 1 drives
+    rewards = {}
+    for rc in (RewardConfig(), RewardConfig(stall=0.3, world_stall=0.7, stall_steps=4)):
+        env = make_env("custom", robots=robots, reward=rc)
+        td = env.reset()
+        out = []
+        for _ in range(6):
+            td.set(K.ACTION, action[None].clone())
+            td = env.step(td)["next"]
+            out.append(td[K.REWARD][0, :, 0].double())
+        rewards[rc.stall] = torch.stack(out)
+    diffs = rewards[0.0] - rewards[0.3]  # (steps, robots): what the stall terms cost
+    expected = torch.zeros(6, 2, dtype=torch.float64)
+    expected[3:, 0] = 0.3 + 0.7  # robot 0: slow steps 4, 5, 6
+    expected[3:, 1] = 0.7  # robot 1 shares its world's stall
+    assert torch.allclose(diffs, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="world_stall=-1"):
+        RewardConfig(world_stall=-1.0)
+    with pytest.raises(ValueError, match="stall_steps=0"):
+        RewardConfig(stall_steps=0)
+
+
 def test_bad_reward_config_is_rejected():
     from srl_mpc_tensordict.config import RewardConfig
     from srl_mpc_tensordict.training.config import TrainConfig

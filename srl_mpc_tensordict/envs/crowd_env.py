@@ -148,6 +148,7 @@ class PolygonCrowdEnv(EnvBase):
         self._collided = torch.zeros(b, n, dtype=torch.bool)
         self._params = torch.zeros(b, n, 3, dtype=f64)
         self._robot_steps = torch.zeros(b, n, dtype=torch.long)
+        self._slow_steps = torch.zeros(b, n, dtype=torch.long)  # consecutive slow steps (stall reward)
         # Last MPC plan per robot (Formulation.nominal == "previous_plan").
         self._plan_u = torch.zeros(b, n, self.formulation.horizon, 2, dtype=f64)
         self._plan_valid = torch.zeros(b, n, dtype=torch.bool)
@@ -273,6 +274,7 @@ class PolygonCrowdEnv(EnvBase):
         self._collided[bi] = False
         self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
         self._robot_steps[bi] = 0
+        self._slow_steps[bi] = 0
         self._world_steps[bi] = 0
         if self._detour is not None:
             self._detour.reset([bi])
@@ -322,6 +324,7 @@ class PolygonCrowdEnv(EnvBase):
             self._arrived[bi, i] = False
             self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
             self._robot_steps[bi, i] = 0
+            self._slow_steps[bi, i] = 0
             self.stats["spawned"][bi] += 1
         if self._detour is not None:
             self._detour.reset([bi])
@@ -469,6 +472,12 @@ class PolygonCrowdEnv(EnvBase):
                   - rc.safe * l_safe * active)
         if rc.progress:
             reward = reward + rc.progress * (d_goal_before - d_goal_after) * active
+        slow = active & ~stopped & (v.abs() < rc.stall_speed_mps)
+        self._slow_steps = torch.where(slow, self._slow_steps + 1, torch.zeros_like(self._slow_steps))
+        if rc.stall or rc.world_stall:
+            stalled = self._slow_steps >= rc.stall_steps
+            reward = (reward - rc.stall * stalled
+                      - rc.world_stall * stalled.any(1, keepdim=True) * active)
 
         out = self._observe(world_v=world_v, nearest=nearest)
         if self.mode == "training":

@@ -65,6 +65,9 @@ class TrainConfig:
         reward_barrier: what the safety log-barrier measures against: ``"own"`` d_safe (the
             paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
         reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
+        reward_stall, reward_world_stall: per-step cost of a stalled training robot, and of every
+            active robot of a world while any robot of it is stalled (0 = the paper's reward;
+            see ``RewardConfig.stall``).
         init_log_scale: initial log-scale of the pre-tanh Δλ Gaussian of fresh networks (−1).
         detour: ``Formulation.detour`` of the training env and the exported policy (None = the
             preset's value: on for ``"default"``, off for ``"literal"``). The shipped weights
@@ -118,6 +121,8 @@ class TrainConfig:
     lambda_frozen: str = ""
     reward_barrier: str = "own"
     reward_timeout: float = 0.0
+    reward_stall: float = 0.0
+    reward_world_stall: float = 0.0
     init_log_scale: float = -1.0
     detour: bool | None = None
     guard: bool | None = None
@@ -200,7 +205,8 @@ class TrainConfig:
         from ..config import RewardConfig
 
         return RewardConfig(progress=self.reward_progress, barrier=self.reward_barrier,
-                            timeout=self.reward_timeout)
+                            timeout=self.reward_timeout, stall=self.reward_stall,
+                            world_stall=self.reward_world_stall)
 
     @property
     def collector_processes(self) -> int:
