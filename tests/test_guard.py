@@ -12,10 +12,9 @@ from torchrl.envs.utils import step_mdp
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict import make_env
 from srl_mpc_tensordict.config import Formulation, RobotLimits
-from srl_mpc_tensordict.envs.crowd_env import apply_command_limits
+from srl_mpc_tensordict.dynamics import apply_command_limits, unicycle_step
 from srl_mpc_tensordict.geometry.polygon import pad_polygons, random_polygon, to_world
 from srl_mpc_tensordict.modules.guard import GUARD, BrakeGuard
-from srl_mpc_tensordict.modules.mpc import unicycle_step
 from srl_mpc_tensordict.modules.registry import make_controller
 
 LIM = RobotLimits()

@@ -36,38 +36,13 @@ from torchrl.envs import EnvBase
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits, check_int
+from ..dynamics import apply_command_limits, unicycle_rollout, unicycle_step, wrap_angle
 from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
 from ..geometry.sensing import sensed_robots
 from .detour import ParkedDetour
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
-
-
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
-
-
-def apply_command_limits(u: torch.Tensor, last: torch.Tensor, active: torch.Tensor,
-                         limits: RobotLimits) -> torch.Tensor:
-    """The control a robot actually applies for a command: bounds, then per-step increments
-    relative to its last applied control, 0 for inactive robots.
-
-    Args:
-        u: (..., 2) commanded [v, ω] [m/s, rad/s]; last: (..., 2) last applied control;
-        active: (...) bool; limits: the robots' limits.
-
-    Returns:
-        (..., 2) the applied [v, ω].
-    """
-    v = u[..., 0].clamp(limits.v_min_mps, limits.v_max_mps)
-    w = u[..., 1].clamp(-limits.w_max_radps, limits.w_max_radps)
-    v = torch.minimum(torch.maximum(v, last[..., 0] - limits.dv_max_mps),
-                      last[..., 0] + limits.dv_max_mps)
-    w = torch.minimum(torch.maximum(w, last[..., 1] - limits.dw_max_radps),
-                      last[..., 1] + limits.dw_max_radps)
-    applied = torch.stack((v, w), -1)
-    return torch.where(active[..., None], applied, torch.zeros_like(applied))
 
 
 class PolygonCrowdEnv(EnvBase):
@@ -429,17 +404,13 @@ class PolygonCrowdEnv(EnvBase):
                 self._plan_valid = ok
         v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
         state_before = self._state
-        th = self._state[..., 2]
-        dt = lim.dt_s
         d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
-        self._state = self._state + torch.stack(
-            [dt * v * torch.cos(th), dt * v * torch.sin(th), dt * w], -1
-        )
         self._vel = torch.stack([v, w], -1)
+        self._state = unicycle_step(self._state, self._vel, lim.dt_s)
         self._world_steps += 1
         self._robot_steps += active.long()
         st = self.stats
-        st["path_m"] += v.abs() * dt * active
+        st["path_m"] += v.abs() * lim.dt_s * active
         st["speed_sum"] += v.abs() * active
         st["speed_sq_sum"] += v.square() * active
         st["active_frames"] += active.long()
@@ -594,12 +565,7 @@ class PolygonCrowdEnv(EnvBase):
             shifted = torch.cat([self._plan_u[:, :, 1:], self._plan_u[:, :, -1:]], 2)
             use = (self._plan_valid & active)[..., None, None]
             u = torch.where(use, shifted, u)
-        s = [self._state]
-        for k in range(t):
-            x = s[-1]
-            s.append(x + torch.stack([dt * u[..., k, 0] * torch.cos(x[..., 2]),
-                                      dt * u[..., k, 0] * torch.sin(x[..., 2]), dt * u[..., k, 1]], -1))
-        return torch.stack(s, 2), u
+        return unicycle_rollout(self._state, u, dt), u
 
     def reference(self, gsf=None, world_v: torch.Tensor | None = None,
                   worlds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

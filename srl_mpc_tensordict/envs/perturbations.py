@@ -333,7 +333,7 @@ class DelayCompensatedMPC(_DelayedMPCStage):
     With an action delay of K steps (:class:`ActionDelay`), the control the MPC outputs now is
     applied K steps later, after the K commands already queued. This wrapper keeps the same FIFO
     of its own last K commands, ``(K, *batch, 2)``, rolls each robot's state forward through them
-    with the env's own clamps (:func:`~srl_mpc_tensordict.envs.crowd_env.apply_command_limits`)
+    with the env's own clamps (:func:`~srl_mpc_tensordict.dynamics.apply_command_limits`)
     and the unicycle step, and runs the MPC from that predicted state, with the last queued
     command as its last control. A robot uses only its own queued commands (SPEC §9): a
     ``BrakeGuard`` behind the MPC checks the command from the robot's own prediction against

@@ -50,23 +50,19 @@ from tensordict.nn import TensorDictModuleBase
 
 from .. import keys as K
 from ..config import RobotLimits
+from ..dynamics import (
+    apply_command_limits,
+    brake_controls,
+    brake_step,
+    unicycle_rollout,
+    unicycle_step,
+)
 from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.polygon import to_world
 from ..geometry.sensing import sensed_robots
 
 GUARD = K.GUARD  # (1,) bool: the guard replaced the command by braking
 NEIGHBOR_MODELS = ("keep", "speed", "increments")
-
-
-def _brake_step(u: torch.Tensor, limits: RobotLimits) -> torch.Tensor:
-    """One braking step from applied controls ``(..., 2)``: v, ω toward 0 by dv_max, dω_max."""
-    step = torch.tensor([limits.dv_max_mps, limits.dw_max_radps], dtype=u.dtype)
-    return u - torch.maximum(torch.minimum(u, step), -step)
-
-
-def _unicycle(s: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
-    th = s[..., 2]
-    return s + dt * torch.stack((u[..., 0] * torch.cos(th), u[..., 0] * torch.sin(th), u[..., 1]), -1)
 
 
 class BrakeGuard(TensorDictModuleBase):
@@ -175,7 +171,7 @@ class BrakeGuard(TensorDictModuleBase):
             self._prev_stopped = stopped.clone()
             return torch.zeros(b, dtype=state.dtype)
         prev = self._prev_state
-        pred = _unicycle(prev, vel, self.limits.dt_s)[..., :2]
+        pred = unicycle_step(prev, vel, self.limits.dt_s)[..., :2]
         r2 = (state[..., :2] - pred).square().sum(-1)  # (B, N)
         ok = (r2 < 1.0) & ~(stopped & ~self._prev_stopped)
         self._prev_stopped = stopped.clone()
@@ -197,7 +193,7 @@ class BrakeGuard(TensorDictModuleBase):
             self._filt = state.clone()
             self._still = torch.zeros(state.shape[:2], dtype=torch.float64)
             return state
-        pred = _unicycle(self._filt, vel, self.limits.dt_s)[..., :2]
+        pred = unicycle_step(self._filt, vel, self.limits.dt_s)[..., :2]
         z = state[..., :2]
         keep = (z - pred).norm(dim=-1) < 1.0
         # A stopped robot does not move: its estimate is the mean of what was sensed since it
@@ -220,7 +216,7 @@ class BrakeGuard(TensorDictModuleBase):
         states, s = [s0], s0
         parked = stopped.clone()
         for u in controls:
-            s = torch.where(parked[..., None], s, _unicycle(s, u, dt))
+            s = torch.where(parked[..., None], s, unicycle_step(s, u, dt))
             if goal is not None:
                 parked = parked | ((s[..., :2] - goal).norm(dim=-1) < self.goal_tolerance_m)
             states.append(s)
@@ -232,7 +228,7 @@ class BrakeGuard(TensorDictModuleBase):
         out, u = [u0] * hold, u0
         for _ in range(steps):
             out.append(u)
-            u = _brake_step(u, self.limits)
+            u = brake_step(u, self.limits)
         return torch.stack(out)
 
     def _neighbor_controls(self, vel: torch.Tensor) -> list[torch.Tensor]:
@@ -266,7 +262,6 @@ class BrakeGuard(TensorDictModuleBase):
             lead_steps: K, the steps until then; the neighbours' hypotheses, which start from
                 what is sensed now, are advanced K steps (keep going: K + 1 steps held).
         """
-        from ..envs.crowd_env import apply_command_limits
 
         # The geometry needs no gradient and runs on the CPU (shapely); a kept command keeps its
         # own (the MPC's) graph and device.
@@ -294,13 +289,13 @@ class BrakeGuard(TensorDictModuleBase):
             ego_velocity.detach().cpu().to(torch.float64))
 
         go = apply_command_limits(cmd, u_ego, active, lim)
-        brake = torch.where(active[..., None], _brake_step(u_ego, lim), torch.zeros_like(u_ego))
+        brake = torch.where(active[..., None], brake_step(u_ego, lim), torch.zeros_like(u_ego))
         ego = self._rollout(s_ego, self._braking(go, self.n_steps), goal, stopped)  # (B,N,L+1,3)
         lead = int(lead_steps)
         # The neighbours' hypotheses from what is sensed now: hold a control near the last
         # velocity for lead + 1 steps and then brake, or brake now; all from time K on.
         plans = [self._braking(u, self.n_steps, hold=lead) for u in self._neighbor_controls(vel)]
-        plans.append(self._braking(_brake_step(vel, lim), lead + self.n_steps))
+        plans.append(self._braking(brake_step(vel, lim), lead + self.n_steps))
         hyps = [self._rollout(state, u, None, stopped)[:, :, lead:lead + self.n_steps + 1]
                 for u in plans]
         seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
@@ -321,8 +316,6 @@ class BrakeGuard(TensorDictModuleBase):
         return tensordict
 
     def _write_brake_plan(self, td, state, vel, unsafe):
-        from .mpc import brake_controls, unicycle_rollout
-
         plan_u = td.get(K.PLAN_CONTROLS)
         T = plan_u.shape[-2]
         bu = brake_controls(vel, self.limits, T).to(plan_u.device)

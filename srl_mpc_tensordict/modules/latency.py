@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictSequential
 
 from .. import keys as K
 from ..config import RobotLimits
+from ..dynamics import apply_command_limits, unicycle_step
 
 LATENCY = (K.AGENTS, "latency_steps")  # (1,) int64: the robot's latency estimate [steps]
 
@@ -80,7 +81,6 @@ class LatencyAdaptiveMPC(TensorDictSequential):
     # ------------------------------------------------------------------ estimate
     def _estimate(self, vel: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """(B, N) int64 latency estimates, after matching the velocity just observed."""
-        from ..envs.crowd_env import apply_command_limits
 
         d_max = self.max_steps
         if self._issued is None or self._issued.shape[1:] != vel.shape:
@@ -150,8 +150,6 @@ def plan_from_queue(mpc, guard, tensordict: TensorDictBase, queue: torch.Tensor,
     (the env's clamps and unicycle step), the guard checks the command from there against the
     other robots as sensed now, advanced K steps (``BrakeGuard.guard(..., lead_steps=K)``).
     The tensordict keeps its own state and velocity. Returns (tensordict, predicted states)."""
-    from ..envs.crowd_env import apply_command_limits
-    from .mpc import unicycle_step
 
     state, vel = tensordict.get(K.STATE), tensordict.get(K.VELOCITY)
     active = tensordict.get(K.ACTIVE, None)

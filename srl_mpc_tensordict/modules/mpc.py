@@ -37,6 +37,12 @@ from tensordict.nn import TensorDictModuleBase
 
 from srl_mpc_tensordict import keys
 from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.dynamics import (
+    brake_controls,
+    unicycle_rollout,
+    unicycle_step,
+    unwrap_sequence,
+)
 
 __all__ = [
     "DEFAULT_ROLLOUT_SOLVER",
@@ -132,24 +138,6 @@ def safety_affine(
         - (d_safe[:, :, None] if d_safe.dim() == 2 else d_safe[:, None, None])
     )
     return H_lin, H_const
-
-
-def unicycle_step(s: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
-    """One step of paper eq. ``app_diff_drive``. s: (..., 3) [m, m, rad]; u: (..., 2) [m/s, rad/s]."""
-    th = s[..., 2]
-    return torch.stack(
-        (s[..., 0] + dt * u[..., 0] * torch.cos(th), s[..., 1] + dt * u[..., 0] * torch.sin(th),
-         th + dt * u[..., 1]),
-        dim=-1,
-    )
-
-
-def unicycle_rollout(s0: torch.Tensor, U: torch.Tensor, dt: float) -> torch.Tensor:
-    """Nonlinear rollout. s0: (..., 3); U: (..., T, 2). Returns (..., T+1, 3) states s_0..s_T."""
-    states = [s0]
-    for k in range(U.shape[-2]):
-        states.append(unicycle_step(states[-1], U[..., k, :], dt))
-    return torch.stack(states, dim=-2)
 
 
 def linearize_unicycle(
@@ -286,45 +274,12 @@ def solve_qp_daqp(
     return torch.from_numpy(u), torch.from_numpy(ok)
 
 
-def brake_controls(last_control: torch.Tensor, limits: RobotLimits, horizon: int) -> torch.Tensor:
-    """Fallback plan: v and ω move toward 0 by at most dv_max / dw_max per step.
-
-    Args:
-        last_control: (..., 2) last applied [v, ω]; non-finite entries are read as 0.
-        limits: robot limits.
-        horizon: T.
-
-    Returns:
-        (..., T, 2) braking controls, clipped to the input bounds.
-    """
-    u = torch.nan_to_num(last_control, nan=0.0, posinf=0.0, neginf=0.0)
-    step = torch.tensor([limits.dv_max_mps, limits.dw_max_radps], dtype=u.dtype, device=u.device)
-    out = []
-    for _ in range(horizon):
-        u = u - torch.maximum(torch.minimum(u, step), -step)
-        out.append(_clip_controls(u, limits))
-    return torch.stack(out, dim=-2)
-
-
 def _clip_controls(u: torch.Tensor, limits: RobotLimits) -> torch.Tensor:
     return torch.stack(
         (u[..., 0].clamp(limits.v_min_mps, limits.v_max_mps),
          u[..., 1].clamp(-limits.w_max_radps, limits.w_max_radps)),
         dim=-1,
     )
-
-
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-    return torch.atan2(torch.sin(a), torch.cos(a))
-
-
-def _unwrap_sequence(theta0: torch.Tensor, seq: torch.Tensor) -> torch.Tensor:
-    """Unwrap seq (B, T) so seq[0] is within π of theta0 (B,) and each next within π of the last."""
-    out, prev = [], theta0
-    for k in range(seq.shape[-1]):
-        prev = prev + _wrap(seq[:, k] - prev)
-        out.append(prev)
-    return torch.stack(out, -1)
 
 
 @dataclass
@@ -498,10 +453,10 @@ class SRLMPCModule(TensorDictModuleBase):
         s0 = x.state
         th0 = s0[:, 2]
         nom_s = torch.cat((x.nominal_states[..., :2],
-                           _unwrap_sequence(th0, x.nominal_states[..., 2]).unsqueeze(-1)), -1)
+                           unwrap_sequence(th0, x.nominal_states[..., 2]).unsqueeze(-1)), -1)
         A, Bm, c = linearize_unicycle(nom_s, x.nominal_controls, lim.dt_s, f.lin_speed_floor_mps)
         S_lin, S_const = condense(s0, A, Bm, c)
-        th_ref = _unwrap_sequence(th0, x.reference_states[..., 2])
+        th_ref = unwrap_sequence(th0, x.reference_states[..., 2])
         w_p, w_u, d_safe = x.params.unbind(-1)
         sq_wp = w_p.clamp_min(1e-12).sqrt()
         sq_wu = w_u.clamp_min(1e-12).sqrt()

@@ -13,7 +13,6 @@ so stateful methods can clear their per-robot memory.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from srl_mpc_tensordict.config import RobotLimits
+from srl_mpc_tensordict.dynamics import wrap_angle
 from srl_mpc_tensordict.keys import (
     ACTION,
     ARRIVED,
@@ -32,11 +32,6 @@ from srl_mpc_tensordict.keys import (
     STATE,
     VELOCITY,
 )
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles [rad] to [-π, π)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def holonomic_to_unicycle(

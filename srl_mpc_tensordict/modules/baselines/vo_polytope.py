@@ -22,12 +22,8 @@ import math
 import numpy as np
 
 from srl_mpc_tensordict.config import RobotLimits
-from srl_mpc_tensordict.modules.baselines.heading import (
-    HolonomicBaseline,
-    Scene,
-    circumradius,
-    wrap_angle,
-)
+from srl_mpc_tensordict.dynamics import wrap_angle
+from srl_mpc_tensordict.modules.baselines.heading import HolonomicBaseline, Scene, circumradius
 
 
 def _edge_valid(verts: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
