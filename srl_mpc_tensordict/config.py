@@ -78,7 +78,7 @@ class Formulation:
             along the centre direction) instead of 0.
         detour: re-aim the reference of a robot whose straight line to the goal passes parked
             (or collided) robots or obstacle parts along a grid shortest path round them
-            (``envs/detour.py``; False = literal). With either reference a blocked robot's
+            (``guidance/detour.py``; False = literal). With either reference a blocked robot's
             reference points run from its position towards the aim point.
         detour_margin_m: clearance the detour adds to the robot's circumscribed radius and its
             d_safe [m].

@@ -337,12 +337,12 @@ def test_partial_training_reset_observes_as_a_full_observation():
     world computed right after (GSFs, nearest distances and detour references included)."""
     env = make_env("random_polygon", n_robots=12, num_envs=4, seed=3, mode="training")
     base = env.base_env
-    assert base._detour is not None
+    assert base.perceiver.detour is not None
     checked, real_reset = [], base._reset
 
     def reset(tensordict=None, **kw):
         out = real_reset(tensordict, **kw)
-        if tensordict is not None and base._last_gsf is not None:
+        if tensordict is not None and base.perceiver.last_gsf is not None:
             full = base._observe()
             for key in out.keys(True, True):
                 if key in full.keys(True, True):

@@ -61,7 +61,7 @@ def main(argv=None):
 
                 print(rec["episode"], i, *(f"{x:.2f}" for x in (
                     float(np.linalg.norm(base._state[w, i, :2].numpy() - goal[i])),
-                    float(base._params[w, i, 2]), float(base._params[w, i, 1]),
+                    float(base.perceiver.params[w, i, 2]), float(base.perceiver.params[w, i, 1]),
                     float(base._vel[w, i, 0]), near(arrived, polys[i]),
                     near(~arrived & ~collided, polys[i]), near(arrived, shapely.Point(goal[i])))))
 

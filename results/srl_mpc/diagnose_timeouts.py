@@ -41,7 +41,7 @@ for start in range(e0, e1, 16):
             d_parked = min([polys[i].distance(polys[j]) for j in parked] or [np.inf])
             g_parked = min([goal.distance(polys[j]) for j in parked] or [np.inf])
             near = sum(goal.distance(polys[j]) < 1.0 for j in parked)
-            lam = base._params[w, i].tolist()
+            lam = base.perceiver.params[w, i].tolist()
             v, om = base._vel[w, i].tolist()
             print(rec["episode"], i, f"{d_goal:.2f} {float(base._foot[w, i].norm(dim=-1).max()):.2f} "
                   f"{lam[0]:.2f} {lam[1]:.2f} {lam[2]:.2f} {v:.2f} {om:.2f} {d_parked:.2f} "

@@ -36,12 +36,11 @@ from torchrl.envs import EnvBase
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits, check_int
-from ..dynamics import apply_command_limits, unicycle_rollout, unicycle_step, wrap_angle
+from ..dynamics import apply_command_limits, unicycle_step
 from ..geometry.ccd import swept_contact, swept_discs_near
-from ..geometry.gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
+from ..geometry.gsf import nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
-from ..geometry.sensing import sensed_robots
-from .detour import ParkedDetour
+from ..perception.perceiver import Perceiver, Scene
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
 
 
@@ -121,17 +120,8 @@ class PolygonCrowdEnv(EnvBase):
         self._foot = torch.zeros(b, n, v, 2, dtype=f64)
         self._arrived = torch.zeros(b, n, dtype=torch.bool)
         self._collided = torch.zeros(b, n, dtype=torch.bool)
-        self._params = torch.zeros(b, n, 3, dtype=f64)
         self._robot_steps = torch.zeros(b, n, dtype=torch.long)
         self._slow_steps = torch.zeros(b, n, dtype=torch.long)  # consecutive slow steps (stall reward)
-        # Last MPC plan per robot (Formulation.nominal == "previous_plan").
-        self._plan_u = torch.zeros(b, n, self.formulation.horizon, 2, dtype=f64)
-        self._plan_valid = torch.zeros(b, n, dtype=torch.bool)
-        # Sensing (SPEC §9): which robots each robot senses now, (B, N, N), and which it has
-        # ever sensed since its world or it was (re)drawn (the detour's map of parked robots:
-        # a stopped robot does not move, so a robot remembers it once seen).
-        self._sensed = torch.zeros(b, n, n, dtype=torch.bool)
-        self._seen = torch.zeros(b, n, n, dtype=torch.bool)
         self._world_steps = torch.zeros(b, dtype=torch.long)
         self._episode = torch.zeros(b, dtype=torch.long)
         self._obstacles = torch.zeros(b, self.n_obstacles, self.obstacle_vertices, 2, dtype=f64)
@@ -156,14 +146,14 @@ class PolygonCrowdEnv(EnvBase):
         if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
             raise ValueError(f"Formulation: detour_goal_shift_m={f.detour_goal_shift_m} must be < the "
                              f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
-        self._detour = (ParkedDetour(b, n, extent_m=(-1.0, self.world.size_m + 1.0),
-                                     margin_m=f.detour_margin_m, lookahead_m=f.detour_lookahead_m,
-                                     goal_shift_m=f.detour_goal_shift_m,
-                                     replan_m=f.detour_replan_m)
-                        if f.detour else None)
-        # The last observation's shapely and detour results, which a partial training reset
-        # reuses for the worlds it did not redraw (``_observe(worlds=...)``).
-        self._last_gsf = self._last_nearest = self._last_detour = None
+        # Everything the controllers read beyond the raw state (nominal, reference with the
+        # detour, sensing, GSFs) comes from the perception stage, the same one that
+        # ``perception.Perception`` runs on any other env.
+        self.perceiver = Perceiver(b, n, self.formulation, self.limits, self.param_space,
+                                   extent_m=(-1.0, self.world.size_m + 1.0))
+        # The last observation's contact distances, which a partial training reset reuses for
+        # the worlds it did not redraw (``_observe(worlds=...)``).
+        self._last_nearest = None
         self._allow_done_after_reset = mode == "evaluation"
         self._make_spec()
 
@@ -243,16 +233,12 @@ class PolygonCrowdEnv(EnvBase):
         if self.n_obstacles:
             self._obstacles[bi] = torch.as_tensor(pad_polygons(layout.obstacles, self.obstacle_vertices))
         self._vel[bi] = 0.0
-        self._plan_valid[bi] = False
-        self._seen[bi] = False
         self._arrived[bi] = False
         self._collided[bi] = False
-        self._params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
         self._robot_steps[bi] = 0
         self._slow_steps[bi] = 0
         self._world_steps[bi] = 0
-        if self._detour is not None:
-            self._detour.reset([bi])
+        self.perceiver.reset_worlds([bi])
         for key, val in self.stats.items():
             val[bi] = -1 if key == "arrive_step" else 0
         self.stats["spawned"][bi] = n
@@ -292,17 +278,13 @@ class PolygonCrowdEnv(EnvBase):
             self._foot[bi, i] = torch.as_tensor(pad_polygons([foot], self.max_vertices)[0])
             world_v[i] = to_world(self._foot[bi, i], self._state[bi, i]).numpy()
             self._vel[bi, i] = 0.0
-            self._plan_valid[bi, i] = False
-            self._seen[bi, i] = False
-            self._seen[bi, :, i] = False
             self._collided[bi, i] = False
             self._arrived[bi, i] = False
-            self._params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
+            self.perceiver.reset_robot(bi, i)
             self._robot_steps[bi, i] = 0
             self._slow_steps[bi, i] = 0
             self.stats["spawned"][bi] += 1
-        if self._detour is not None:
-            self._detour.reset([bi])
+        self.perceiver.reset_detour([bi])
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -385,23 +367,7 @@ class PolygonCrowdEnv(EnvBase):
         if bad.any():
             where = [tuple(x) for x in bad.nonzero().tolist()]
             raise ValueError(f"agents.action is not finite for (world, robot) {where[:10]}")
-        if K.MPC_PARAMS in tensordict.keys(True):
-            p = tensordict.get(K.MPC_PARAMS).to(torch.float64).reshape(b, n, 3)
-            lo = torch.tensor(self.param_space.low, dtype=torch.float64)
-            hi = torch.tensor(self.param_space.high, dtype=torch.float64)
-            self._params = torch.where(torch.isfinite(p), p, self._params).clamp(lo, hi)
-        if self.formulation.nominal == "previous_plan":
-            plan = tensordict.get(K.PLAN_CONTROLS, None)
-            if plan is None:
-                self._plan_valid[:] = False
-            else:
-                plan = plan.to(torch.float64).reshape(b, n, -1, 2)
-                ok = torch.isfinite(plan).all(-1).all(-1)
-                status = tensordict.get(K.MPC_STATUS, None)
-                if status is not None:
-                    ok &= status.reshape(b, n) == 0
-                self._plan_u = torch.where(ok[..., None, None], torch.nan_to_num(plan), self._plan_u)
-                self._plan_valid = ok
+        self.perceiver.take_commands(tensordict)
         v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
         state_before = self._state
         d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
@@ -435,7 +401,7 @@ class PolygonCrowdEnv(EnvBase):
         st["arrivals"] += new_arr.sum(1)
         st["collisions"] += new_col.sum(1)
 
-        d_safe = self._params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m
+        d_safe = self.perceiver.params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m
         d_near = nearest.clamp_max(1e6)
         ratio = torch.log(d_safe / d_near.clamp_min(rc.eps_d_m)) / math.log(rc.d_safe_max_m / rc.d_safe_min_m)
         l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
@@ -551,161 +517,16 @@ class PolygonCrowdEnv(EnvBase):
             geoms = np.concatenate([geoms, self._obstacle_geoms], 1)
         return nearest_and_contact(self._all_world_vertices(world_v), geoms, self.n_robots, rows)
 
-    def nominal(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Current states propagated with the last applied control; stopped robots stay still.
-
-        Returns:
-            states ``(B, N, T+1, 3)`` and controls ``(B, N, T, 2)`` (float64).
-        """
-        t, dt = self.formulation.horizon, self.limits.dt_s
-        active = ~(self._arrived | self._collided)
-        u = torch.where(active[..., None], self._vel, torch.zeros_like(self._vel))
-        u = u[:, :, None].expand(-1, -1, t, -1).clone()
-        if self.formulation.nominal == "previous_plan":
-            shifted = torch.cat([self._plan_u[:, :, 1:], self._plan_u[:, :, -1:]], 2)
-            use = (self._plan_valid & active)[..., None, None]
-            u = torch.where(use, shifted, u)
-        return unicycle_rollout(self._state, u, dt), u
-
-    def reference(self, gsf=None, world_v: torch.Tensor | None = None,
-                  worlds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Path-tracking reference for k = 1..T (states) and k = 0..T−1 (controls), SPEC §4.
-
-        ``Formulation.reference == "path"``: points advance v_ref·Δt per step along the start→goal
-        line from the robot's projection, clipped at the goal; θ_ref = path heading.
-        ``"goal"``: the same along the line from the current position to the goal (θ_ref = bearing).
-        ``ref_taper_m`` scales v_ref linearly down to 0 within that distance of the goal. θ_ref is
-        unwrapped to the robot's heading; v_ref,k is the reference's own advance over step k.
-        ``detour``: a robot whose line to the goal is blocked by stopped robots or obstacle parts
-        gets reference points from its position towards an aim point along a path round them
-        (``envs/detour.py``, either reference); the taper measures the straight distance to the
-        goal, or to the shifted goal of ``detour_goal_shift_m``. ``worlds`` ((B,) bool): plan
-        detours in those worlds only and repeat the last call's aim points elsewhere (the env's
-        partial resets).
-
-        Returns:
-            states ``(B, N, T, 3)`` and controls ``(B, N, T, 2)`` (float64).
-        """
-        f, lim = self.formulation, self.limits
-        t, dt = f.horizon, lim.dt_s
-        pos, th = self._state[..., :2], self._state[..., 2]
-        if f.reference == "path":
-            origin = self._start
-            seg = self._goal - origin
-            length = seg.norm(dim=-1)
-            direction = seg / length.clamp_min(1e-9)[..., None]
-            s0 = ((pos - origin) * direction).sum(-1).clamp(min=0.0)
-            s0 = torch.minimum(s0, length)
-        else:
-            origin = pos
-            seg = self._goal - pos
-            length = seg.norm(dim=-1)
-            direction = seg / length.clamp_min(1e-9)[..., None]
-            s0 = torch.zeros_like(length)
-        goal_pt = self._goal
-        if self._detour is not None:
-            line_start = origin + s0[..., None] * direction if f.reference == "path" else None
-            if world_v is None:
-                world_v = to_world(self._foot, self._state)
-            used, aim_dir, target = self._detour_direction(world_v, line_start, worlds)
-            if used.any():
-                goal_pt = torch.where(used[..., None], target, goal_pt)
-                # A blocked robot's reference starts at its position and heads for the aim point.
-                d_goal = (target - pos).norm(dim=-1)
-                origin = torch.where(used[..., None], pos, origin)
-                direction = torch.where(used[..., None], aim_dir, direction)
-                s0 = torch.where(used, torch.zeros_like(s0), s0)
-                length = torch.where(used, d_goal, length)
-        remaining = (length - s0).clamp(min=0.0)
-        v_ref = torch.full_like(length, lim.v_ref_mps)
-        if f.ref_taper_m > 0:
-            v_ref = v_ref * (remaining / f.ref_taper_m).clamp(max=1.0)
-        heading = torch.atan2(direction[..., 1], direction[..., 0])
-        heading = torch.where(length > 1e-9, heading, th)
-        alpha = wrap_angle(heading - th)
-        if f.ref_align_speed:
-            scale = torch.cos(alpha) / math.cos(f.ref_align_free_rad)
-            v_ref = v_ref * scale.clamp(0.0, 1.0)
-        if f.ref_turn_cap:
-            # Radius of the circle tangent to the heading through the goal: d / (2 |sin α|).
-            d_goal = (goal_pt - pos).norm(dim=-1)
-            cap = lim.w_max_radps * d_goal / (2.0 * torch.sin(alpha).abs()).clamp_min(1e-9)
-            v_ref = torch.minimum(v_ref, cap)
-        ks = torch.arange(0, t + 1, dtype=torch.float64)
-        s = torch.minimum(s0[..., None] + ks * v_ref[..., None] * dt, length[..., None])  # (B,N,T+1)
-        pts = origin[..., None, :] + s[..., None] * direction[..., None, :]
-        if f.avoid_turn_rad > 0 and gsf is not None:
-            heading = heading - f.avoid_turn_rad * self._moving_neighbor_ahead(gsf)
-        theta_ref = th + wrap_angle(heading - th)
-        states = torch.cat([pts[..., 1:, :], theta_ref[..., None, None].expand(-1, -1, t, 1)], -1)
-        v_k = (s[..., 1:] - s[..., :-1]) / dt
-        controls = torch.stack([v_k, torch.zeros_like(v_k)], -1)
-        return states, controls
-
-    def _detour_direction(self, world_v: torch.Tensor, line_start: torch.Tensor | None = None,
-                          worlds: torch.Tensor | None = None
-                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B, N) bool robots that need a detour, (B, N, 2) unit directions to their aim points and
-        (B, N, 2) the (possibly shifted) goals their references end at. With ``worlds`` ((B,)
-        bool) only those worlds are planned; the others repeat the previous call's answer."""
-        stopped = (self._arrived | self._collided)
-        pos = self._state[..., :2]
-        known = None if self.formulation.sensing_range_m is None else self._seen.numpy()
-        aim, target, used = self._detour.aim(
-            pos.numpy(), self._goal.numpy(),
-            (self._foot.norm(dim=-1).amax(-1) + self._params[..., 2]).numpy(),
-            (~stopped).numpy(), stopped.numpy(), world_v.numpy(), self._obstacle_geoms,
-            None if line_start is None else line_start.numpy(),
-            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist(), known=known)
-        if worlds is not None:
-            keep = ~worlds.numpy()
-            last_aim, last_target, last_used = self._last_detour
-            aim[keep], target[keep], used[keep] = last_aim[keep], last_target[keep], last_used[keep]
-        self._last_detour = (aim, target, used)
-        to_aim = torch.as_tensor(aim) - pos
-        return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
-                torch.as_tensor(target))
-
-    def _neighbor_stopped(self, neighbor: torch.Tensor) -> torch.Tensor:
-        """``(B, N, K)`` whether each GSF neighbour slot holds an arrived or collided robot
-        (False for padding; obstacle parts are checked by index, ``neighbor >= N``)."""
-        b, n = self.batch_size[0], self.n_robots
-        stopped = (self._arrived | self._collided)[:, None, :].expand(b, n, n)
-        return torch.gather(stopped, 2, neighbor.clamp(0, n - 1)) & (neighbor >= 0) & (neighbor < n)
-
-    def _moving_neighbor_ahead(self, gsf) -> torch.Tensor:
-        """``(B, N)`` 1.0 where a moving robot neighbour (any neighbour, parked robots and obstacle
-        parts included, with ``avoid_turn_static``) is within range and in front."""
-        b, n = self.batch_size[0], self.n_robots
-        f = self.formulation
-        is_robot = (gsf.neighbor >= 0) & (gsf.neighbor < n)
-        idx = gsf.neighbor.clamp(0, n - 1)  # (B, N, K)
-        moving = ~self._neighbor_stopped(gsf.neighbor)
-        pos = self._state[..., :2]
-        head = torch.stack([torch.cos(self._state[..., 2]), torch.sin(self._state[..., 2])], -1)
-        close = gsf.distance[..., 0] < f.avoid_turn_range_m
-        if f.avoid_turn_static:
-            # μ̄ points neighbour → ego, so a neighbour ahead has μ̄·heading < 0 (works for
-            # obstacle parts, which have no centre state).
-            ahead = (gsf.direction[..., 0, :] * head[:, :, None]).sum(-1) < 0
-            return ((gsf.neighbor >= 0) & close & ahead).any(-1).double()
-        nbr_pos = torch.gather(pos[:, None].expand(b, n, n, 2), 2, idx[..., None].expand(-1, -1, -1, 2))
-        ahead = ((nbr_pos - pos[:, :, None]) * head[:, :, None]).sum(-1) > 0
-        return (is_robot & moving & close & ahead).any(-1).double()
-
-    def _sense(self) -> None:
-        """Update what each robot senses from the current poses (``geometry/sensing.py``)."""
-        radius = self._foot.norm(dim=-1).amax(-1)
-        self._sensed = sensed_robots(self._state[..., :2], radius, self.formulation.sensing_range_m)
-        self._seen |= self._sensed
+    def scene(self) -> Scene:
+        """The raw physical state of every world, as the perception reads it (a view)."""
+        return Scene(self._state, self._vel, self._goal, self._start, self._foot, self._arrived,
+                     self._collided, self._obstacles if self.n_obstacles else None,
+                     self._obstacle_geoms)
 
     def visible(self) -> torch.Tensor | None:
-        """``(B, N, N + M)`` bool: the objects each robot may take as GSF neighbours, the robots
-        it senses and every obstacle part (the known map); None without a sensing range."""
-        if self.formulation.sensing_range_m is None:
-            return None
-        b, n = self.batch_size[0], self.n_robots
-        return torch.cat([self._sensed, torch.ones(b, n, self.n_obstacles, dtype=torch.bool)], -1)
+        """``(B, N, N + M)`` bool: the objects each robot may take as GSF neighbours (see
+        :meth:`Perceiver.visible`); None without a sensing range."""
+        return self.perceiver.visible(self.n_obstacles)
 
     def _observe(self, world_v=None, nearest=None, worlds: torch.Tensor | None = None
                  ) -> TensorDictBase:
@@ -713,8 +534,8 @@ class PolygonCrowdEnv(EnvBase):
         worlds whose state changed since the last call; the shapely queries and detour plans of
         the others are taken from that call (they would give the same answer)."""
         b, n = self.batch_size[0], self.n_robots
-        f = self.formulation
-        if worlds is not None and (self.observation_noise is not None or self._last_gsf is None):
+        if worlds is not None and (self.observation_noise is not None
+                                   or self.perceiver.last_gsf is None):
             worlds = None
         if world_v is None:
             world_v = to_world(self._foot, self._state)
@@ -722,49 +543,18 @@ class PolygonCrowdEnv(EnvBase):
             nearest, _ = self._nearest(world_v, worlds)
             if worlds is not None:
                 nearest = torch.where(worlds[:, None], nearest, self._last_nearest)
-        nom_s, nom_u = self.nominal()
-        active = ~(self._arrived | self._collided)
-        self._sense()
-        robot_world = to_world(self._foot[:, :, None], nom_s)
-        if self.observation_noise is not None:
-            gsf = self.observation_noise(self, robot_world, nom_s, active)
-        else:
-            robot_geoms = None
-            if worlds is not None:
-                robot_geoms = np.empty(robot_world.shape[:3], dtype=object)
-                robot_geoms[worlds.numpy()] = polygons_from_vertices(robot_world[worlds].numpy())
-            gsf = compute_gsf(robot_world, self._foot, nom_s,
-                              self._obstacles if self.n_obstacles else None,
-                              active if worlds is None else active & worlds[:, None],
-                              n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                              robot_geoms=robot_geoms, obstacle_geoms=self._obstacle_geoms,
-                              visible=self.visible())
-            if worlds is not None:
-                last, w = self._last_gsf, worlds
-                gsf = GSF(torch.where(w[:, None, None], gsf.neighbor, last.neighbor),
-                          torch.where(w[:, None, None, None, None], gsf.direction, last.direction),
-                          torch.where(w[:, None, None, None], gsf.distance, last.distance))
-        self._last_gsf, self._last_nearest = gsf, nearest
-        ref_s, ref_u = self.reference(gsf, world_v, worlds)
-        static = (gsf.neighbor >= n) | self._neighbor_stopped(gsf.neighbor)
-        if f.static_d_safe_range_m is not None:
-            # With a range, only robots that near their goals see their static neighbours so.
-            near = (self._state[..., :2] - self._goal).norm(dim=-1) < f.static_d_safe_range_m
-            static = static & near[..., None]
+        self._last_nearest = nearest
+        noise = self.observation_noise
+        gsf_fn = None if noise is None else (lambda rw, nom, active: noise(self, rw, nom, active))
+        seen = self.perceiver.observe(self.scene(), world_v, worlds, gsf_fn)
         f32 = lambda x: x.to(torch.float32)
-        obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
-        obs_self = torch.cat([self._vel[..., :1], self._params], -1)
         agents = {
             "state": f32(self._state), "velocity": f32(self._vel), "goal": f32(self._goal),
             "start": f32(self._start), "footprint": f32(self._foot),
             "arrived": self._arrived[..., None].clone(), "collided": self._collided[..., None].clone(),
-            "active": active[..., None], "nearest_distance": f32(nearest.clamp_max(1e3)[..., None]),
-            "nominal": {"states": f32(nom_s), "controls": f32(nom_u)},
-            "reference": {"states": f32(ref_s), "controls": f32(ref_u)},
-            "gsf": {"neighbor": gsf.neighbor, "direction": f32(gsf.direction),
-                    "distance": f32(gsf.distance), "static": static},
-            "observation": {"gsf": f32(obs_gsf), "self": f32(obs_self)},
-            "mpc_params": f32(self._params),
+            "active": ~(self._arrived | self._collided)[..., None],
+            "nearest_distance": f32(nearest.clamp_max(1e3)[..., None]),
+            **seen,
         }
         data = {"agents": TensorDict(agents, batch_size=[b, n]),
                 "episode": self._episode.clone(), "step": self._world_steps.clone()}
