@@ -28,11 +28,26 @@ class Controller(TensorDictSequential):
     """A named controller pipeline; ``reset()`` clears per-episode state of its modules."""
 
     def __init__(self, name: str, *modules, formulation: Formulation | None = None,
-                 params: ParamSpace | None = None):
+                 params: ParamSpace | None = None, limits: RobotLimits | None = None):
         super().__init__(*modules)
         self.name = name
         self.formulation = formulation
         self.params = params
+        self.limits = limits or RobotLimits()
+
+    def perception(self, extent_m: tuple[float, float] = (-1.0, 11.0), pad_vertices: int = 9):
+        """The TorchRL transform that gives this controller, on any env exposing the raw keys
+        (state, velocity, goal, footprint; see ``perception/transforms.py``), everything it
+        reads: ``TransformedEnv(my_env, ctrl.perception())``. It runs the perception of
+        ``PolygonCrowdEnv``, with this controller's formulation, limits and initial λ.
+        ``extent_m``: the detour's grid [m] (the workspace and a margin); ``pad_vertices``:
+        see :class:`~srl_mpc_tensordict.perception.transforms.Perception`."""
+        from torchrl.envs import Compose
+
+        from ..perception.transforms import Perception
+
+        return Compose(Perception(self.formulation, self.limits, self.params, extent_m=extent_m,
+                                  pad_vertices=pad_vertices))
 
     def env_kwargs(self) -> dict:
         """``make_env`` keywords this controller needs: the ``formulation`` its env must produce
@@ -102,7 +117,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
         # (their centres within it; the MPC's rule, ``geometry/sensing.py``, also counts a
         # robot whose footprint reaches into it, so the VO robots never see more).
         overrides.setdefault("neighbor_dist_m", SENSING_RANGE_M)
-        return Controller(name, cls(limits, **overrides), formulation=Formulation())
+        return Controller(name, cls(limits, **overrides), formulation=Formulation(), limits=limits)
 
     from .guard import BrakeGuard
     from .mpc import SRLMPCModule
@@ -137,7 +152,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
         params = ConstantParams(*w)
     stages = mpc_stages(SRLMPCModule(form, limits, **mpc_kw),
                         BrakeGuard.for_formulation(form, limits))
-    return Controller(name, params, *stages, formulation=form)
+    return Controller(name, params, *stages, formulation=form, limits=limits)
 
 
 def mpc_stages(mpc, guard: list) -> list:

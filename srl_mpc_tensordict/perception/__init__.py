@@ -6,5 +6,6 @@ arrived / collided, obstacle vertices).
 """
 
 from .perceiver import Perceiver, Scene
+from .transforms import Perception
 
-__all__ = ["Perceiver", "Scene"]
+__all__ = ["Perceiver", "Perception", "Scene"]

@@ -136,7 +136,7 @@ def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: 
 
     return Controller("srl_mpc", DeterministicActor(policy.actor), ParameterUpdate(params),
                       *mpc_stages(policy.mpc, policy.guard), formulation=formulation,
-                      params=params)
+                      params=params, limits=policy.mpc.limits)
 
 
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,
