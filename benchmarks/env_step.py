@@ -18,6 +18,7 @@ import time
 import torch
 
 import srl_mpc_tensordict.envs.crowd_env as ce
+import srl_mpc_tensordict.perception.perceiver as pc
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.envs.scenarios import WorldConfig
@@ -44,8 +45,8 @@ class _Timer:
 def bench(n, b, steps, repeats, continuous=(True,)):
     """Median ms per robot-step (total, geometry) for each value of ``continuous``."""
     timer = _Timer()
-    orig = (ce.compute_gsf, ce.nearest_and_contact)
-    ce.compute_gsf, ce.nearest_and_contact = timer.wrap(gsf_mod.compute_gsf), timer.wrap(gsf_mod.nearest_and_contact)
+    orig = (pc.compute_gsf, ce.nearest_and_contact)
+    pc.compute_gsf, ce.nearest_and_contact = timer.wrap(gsf_mod.compute_gsf), timer.wrap(gsf_mod.nearest_and_contact)
     try:
         envs = {c: make_env("random_polygon", n_robots=n, num_envs=b, seed=100,
                             world=WorldConfig(continuous_collisions=c)) for c in continuous}
@@ -63,7 +64,7 @@ def bench(n, b, steps, repeats, continuous=(True,)):
             totals[c].append((time.perf_counter() - t0) / (steps * b * n) * 1e3)
             geos[c].append(timer.total / (steps * b * n) * 1e3)
     finally:
-        ce.compute_gsf, ce.nearest_and_contact = orig
+        pc.compute_gsf, ce.nearest_and_contact = orig
     return {c: (statistics.median(totals[c]), statistics.median(geos[c])) for c in continuous}
 
 

@@ -20,8 +20,8 @@ import sys
 import torch
 from torchrl.envs.utils import step_mdp
 
+from srl_mpc_tensordict.controllers import make_controller
 from srl_mpc_tensordict.envs import make_env
-from srl_mpc_tensordict.modules.registry import make_controller
 
 SCENARIOS = ("random_polygon", "cross", "nonconvex", "circular", "traffic")
 CONTROLLERS = ("manual_mpc", "srl_mpc")

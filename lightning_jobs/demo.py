@@ -21,9 +21,9 @@ def main(argv=None):
     p.add_argument("--out", default="outputs/demo.gif")
     args = p.parse_args(argv)
     torch.set_num_threads(2)
-    from srl_mpc_tensordict.evaluation import run_episodes
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.envs import make_env
-    from srl_mpc_tensordict.modules.registry import make_controller
+    from srl_mpc_tensordict.evaluation import run_episodes
     from srl_mpc_tensordict.render import save_gif
 
     ctrl = make_controller(args.controller)

@@ -87,7 +87,7 @@ def label(args: dict, name: str) -> str:
     """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given),
     plus ``_nodetour`` / ``_noguard`` / ``_nostaticcap`` for an MPC controller run with
     ``--no-detour`` / ``--no-guard`` / ``--no-static-cap``."""
-    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
+    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS
 
     if name in MPC_CONTROLLERS:
         name += "".join(suffix for flag, (_, suffix, _) in FEATURES_OFF.items() if args.get(flag))
@@ -103,8 +103,8 @@ def label(args: dict, name: str) -> str:
 def run_cell(args: dict, name: str, n: int):
     """Evaluate one (controller, N) cell; returns (summary, GIF paths). Runs in a worker too."""
     torch.set_num_threads(args["threads"])
+    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS
     from srl_mpc_tensordict.evaluation import evaluate
-    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
     from srl_mpc_tensordict.render import save_gif
 
     kw = {}
@@ -162,7 +162,7 @@ def main(argv=None):
         results_markdown,
         write_csv,
     )
-    from srl_mpc_tensordict.tracking import start_run
+    from srl_mpc_tensordict.tracking import start_job_run
 
     commit = current_commit()  # the code that runs, not the one checked out when it ends
     out = Path(args.out)
@@ -172,12 +172,8 @@ def main(argv=None):
     extra = ("perturbation", "level") if args.perturbation else ()
     run = None
     if not args.no_mlflow:
-        import mlflow
-
-        run = start_run(args.experiment, run_name=f"{'+'.join(args.controllers)} {args.scenario}",
-                        uri=args.tracking_uri)
-        run.__enter__()
-        mlflow.log_params({k: str(v) for k, v in vars(args).items()})
+        run = start_job_run(args.experiment, f"{'+'.join(args.controllers)} {args.scenario}",
+                            args.tracking_uri, args)
     t_start = time.time()
     try:
         cells = [(name, n) for name in args.controllers for n in args.robots]

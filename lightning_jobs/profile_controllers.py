@@ -128,22 +128,22 @@ class _Timer:
 @contextlib.contextmanager
 def _timed_env(env):
     """Wrap the env's ``_observe`` and the ``compute_gsf`` it calls with timers."""
-    from srl_mpc_tensordict.envs import crowd_env
+    from srl_mpc_tensordict.perception import perceiver  # the module that calls compute_gsf
 
     base = env.base_env
-    obs, gsf = _Timer(base._observe), _Timer(crowd_env.compute_gsf)
+    obs, gsf = _Timer(base._observe), _Timer(perceiver.compute_gsf)
     base._observe = obs
-    crowd_env.compute_gsf = gsf
+    perceiver.compute_gsf = gsf
     try:
         yield obs, gsf
     finally:
-        crowd_env.compute_gsf = gsf.fn
+        perceiver.compute_gsf = gsf.fn
         del base._observe
 
 
 def make_profiled_controller(name: str, solver: str | None, formulation: str):
     """The controller to time, or raise (srl_mpc without a checkpoint)."""
-    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS, make_controller
+    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS, make_controller
 
     kw = {}
     if name in MPC_CONTROLLERS:
@@ -259,7 +259,7 @@ def write_csv(rows: list[dict], path: Path) -> Path:
 
 def main(argv=None):
     args = parse_args(argv)
-    from srl_mpc_tensordict.modules.registry import MPC_CONTROLLERS
+    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS
     from srl_mpc_tensordict.tracking import start_run
 
     command = "python lightning_jobs/profile_controllers.py " + " ".join(

@@ -81,7 +81,7 @@ def _set_threads(threads: int) -> None:
 
 def cells(kinds=KINDS) -> list[tuple[str, float | int]]:
     """(perturbation, level) of the paper sweep, in table order."""
-    from srl_mpc_tensordict.envs.perturbations import SWEEP_LEVELS
+    from srl_mpc_tensordict.perturbations import SWEEP_LEVELS
 
     return [(k, lv) for k in kinds for lv in SWEEP_LEVELS[k]]
 
@@ -105,9 +105,9 @@ def run_cell(cfg: dict, kind: str, level) -> dict:
     _set_threads(cfg["threads"])
     import torch
 
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.envs.scenarios import WorldConfig
     from srl_mpc_tensordict.evaluation import evaluate
-    from srl_mpc_tensordict.modules.registry import make_controller
 
     if cfg["controller"] not in _CONTROLLERS:
         _CONTROLLERS[cfg["controller"]] = make_controller(cfg["controller"],
@@ -270,8 +270,8 @@ def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args
 def main(argv=None) -> int:
     args = parse_args(argv)
     _set_threads(args.threads)
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.evaluation.tables import current_commit
-    from srl_mpc_tensordict.modules.registry import make_controller
 
     args.commit = current_commit()  # the code that runs, not the one checked out when it ends
 
@@ -308,14 +308,10 @@ def main(argv=None) -> int:
           f"{args.threads} thread(s) -> {out}", flush=True)
     run = None
     if not args.no_mlflow:
-        import mlflow
+        from srl_mpc_tensordict.tracking import start_job_run
 
-        from srl_mpc_tensordict.tracking import start_run
-
-        run = start_run(args.experiment, run_name=f"robustness {args.controller} N={args.robots}",
-                        uri=args.tracking_uri)
-        run.__enter__()
-        mlflow.log_params({k: str(v) for k, v in vars(args).items()})
+        run = start_job_run(args.experiment, f"robustness {args.controller} N={args.robots}",
+                            args.tracking_uri, args)
     status = 0
     try:
         t0 = time.perf_counter()

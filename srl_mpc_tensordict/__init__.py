@@ -12,7 +12,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "make_env": "srl_mpc_tensordict.envs",
     "PolygonCrowdEnv": "srl_mpc_tensordict.envs",
-    "make_controller": "srl_mpc_tensordict.modules.registry",
+    "make_controller": "srl_mpc_tensordict.controllers",
     "SRLMPCModule": "srl_mpc_tensordict.modules.mpc",
     "ParameterUpdate": "srl_mpc_tensordict.modules.params",
     "evaluate": "srl_mpc_tensordict.evaluation",

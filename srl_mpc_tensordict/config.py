@@ -372,6 +372,17 @@ _KINDS = {
 }
 
 
+def check_positive(owner: str, nonnegative: dict | None = None, **values) -> None:
+    """Raise a ValueError naming ``owner``, the field and its value where a keyword value is not
+    > 0, or a value of ``nonnegative`` is < 0."""
+    for name, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}: {name}={value} must be > 0")
+    for name, value in (nonnegative or {}).items():
+        if not value >= 0:
+            raise ValueError(f"{owner}: {name}={value} must be >= 0")
+
+
 def check_field_types(owner: str, obj) -> None:
     """Raise a TypeError naming the field, the value and the expected type where a dataclass
     field annotated ``int``, ``float``, ``bool`` or ``str`` (optionally ``| None``) holds

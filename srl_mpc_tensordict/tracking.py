@@ -42,6 +42,17 @@ def get_experiment_id(name: str, uri: str | None = None) -> str:
     return mlflow.create_experiment(name, artifact_location=artifact_root(uri))
 
 
+def start_job_run(experiment: str, run_name: str, uri: str | None, args) -> object:
+    """A job's MLflow run, entered, with the job's command-line ``args`` (a Namespace) logged as
+    its parameters; the caller ends it (``run.__exit__``)."""
+    import mlflow
+
+    run = start_run(experiment, run_name=run_name, uri=uri)
+    run.__enter__()
+    mlflow.log_params({k: str(v) for k, v in vars(args).items()})
+    return run
+
+
 def start_run(experiment: str, run_name: str | None = None, uri: str | None = None, **kwargs):
     """``mlflow.start_run`` in ``experiment`` on the resolved store (a context manager)."""
     import mlflow

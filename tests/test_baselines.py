@@ -11,17 +11,8 @@ import shapely
 import torch
 from tensordict import TensorDict
 
+from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.config import RobotLimits
-from srl_mpc_tensordict.keys import (
-    ACTION,
-    ARRIVED,
-    COLLIDED,
-    FOOTPRINT,
-    GOAL,
-    OBSTACLE_VERTICES,
-    STATE,
-    VELOCITY,
-)
 from srl_mpc_tensordict.modules.baselines import (
     AvocadoController,
     OrcaController,
@@ -50,29 +41,29 @@ def make_td(states, goals, footprints, velocity=None, arrived=None, collided=Non
     foot = np.array([list(f) + [f[-1]] * (v - len(f)) for f in footprints], dtype=float)
     td = TensorDict(
         {
-            STATE: torch.tensor([states], dtype=torch.float64),
-            VELOCITY: torch.zeros(1, n, 2, dtype=torch.float64)
+            K.STATE: torch.tensor([states], dtype=torch.float64),
+            K.VELOCITY: torch.zeros(1, n, 2, dtype=torch.float64)
             if velocity is None
             else torch.tensor([velocity], dtype=torch.float64),
-            GOAL: torch.tensor([goals], dtype=torch.float64),
-            FOOTPRINT: torch.tensor(foot[None]),
-            ARRIVED: torch.zeros(1, n, 1, dtype=torch.bool)
+            K.GOAL: torch.tensor([goals], dtype=torch.float64),
+            K.FOOTPRINT: torch.tensor(foot[None]),
+            K.ARRIVED: torch.zeros(1, n, 1, dtype=torch.bool)
             if arrived is None
             else torch.tensor(arrived).reshape(1, n, 1),
-            COLLIDED: torch.zeros(1, n, 1, dtype=torch.bool)
+            K.COLLIDED: torch.zeros(1, n, 1, dtype=torch.bool)
             if collided is None
             else torch.tensor(collided).reshape(1, n, 1),
         },
         batch_size=[1],
     )
     if obstacles is not None:
-        td.set(OBSTACLE_VERTICES, torch.tensor(np.asarray(obstacles, dtype=float)[None]))
+        td.set(K.OBSTACLE_VERTICES, torch.tensor(np.asarray(obstacles, dtype=float)[None]))
     return td
 
 
 def world_polygons(td) -> list[shapely.Polygon]:
-    s = td.get(STATE)[0].numpy()
-    f = td.get(FOOTPRINT)[0].numpy()
+    s = td.get(K.STATE)[0].numpy()
+    f = td.get(K.FOOTPRINT)[0].numpy()
     out = []
     for (x, y, th), fp in zip(s, f):
         c, sn = math.cos(th), math.sin(th)
@@ -86,29 +77,29 @@ def simulate(td, controller, steps, override=None):
     ``override`` maps a robot index to a fixed (v, ω) it applies regardless of the controller.
     """
     limits = RobotLimits()
-    n = td.get(STATE).shape[1]
+    n = td.get(K.STATE).shape[1]
     arrive = [-1] * n
     for t in range(steps):
         controller(td)
-        action = td.get(ACTION)[0].numpy().copy()
+        action = td.get(K.ACTION)[0].numpy().copy()
         for i, u in (override or {}).items():
             action[i] = u
-        s = td.get(STATE)[0].numpy().copy()
+        s = td.get(K.STATE)[0].numpy().copy()
         s[:, 0] += limits.dt_s * action[:, 0] * np.cos(s[:, 2])
         s[:, 1] += limits.dt_s * action[:, 0] * np.sin(s[:, 2])
         s[:, 2] += limits.dt_s * action[:, 1]
-        td.set(STATE, torch.tensor(s[None]))
-        td.set(VELOCITY, torch.tensor(action[None]))
+        td.set(K.STATE, torch.tensor(s[None]))
+        td.set(K.VELOCITY, torch.tensor(action[None]))
         polys = world_polygons(td)
         for i in range(n):
             for j in range(i + 1, n):
                 if polys[i].intersects(polys[j]):
                     return arrive, True, td
-        dist = np.linalg.norm(s[:, :2] - td.get(GOAL)[0].numpy(), axis=-1)
-        arrived = td.get(ARRIVED)[0, :, 0].numpy() | (dist < 0.3)
+        dist = np.linalg.norm(s[:, :2] - td.get(K.GOAL)[0].numpy(), axis=-1)
+        arrived = td.get(K.ARRIVED)[0, :, 0].numpy() | (dist < 0.3)
         for i in np.flatnonzero(arrived):
             arrive[i] = t if arrive[i] < 0 else arrive[i]
-        td.set(ARRIVED, torch.tensor(arrived).reshape(1, n, 1))
+        td.set(K.ARRIVED, torch.tensor(arrived).reshape(1, n, 1))
         if arrived.all():
             break
     return arrive, False, td
@@ -150,17 +141,17 @@ def test_module_batches_zeroes_static_and_respects_limits(name):
     collided[2, 1, 0] = True
     td = TensorDict(
         {
-            STATE: torch.tensor(state, dtype=torch.float32),
-            VELOCITY: torch.tensor(velocity, dtype=torch.float32),
-            GOAL: torch.tensor(rng.uniform(1, 9, (3, envs, n, 2)), dtype=torch.float32),
-            FOOTPRINT: torch.tensor([SQUARE] * n, dtype=torch.float32).expand(3, envs, n, 4, 2),
-            ARRIVED: torch.tensor(arrived),
-            COLLIDED: torch.tensor(collided),
+            K.STATE: torch.tensor(state, dtype=torch.float32),
+            K.VELOCITY: torch.tensor(velocity, dtype=torch.float32),
+            K.GOAL: torch.tensor(rng.uniform(1, 9, (3, envs, n, 2)), dtype=torch.float32),
+            K.FOOTPRINT: torch.tensor([SQUARE] * n, dtype=torch.float32).expand(3, envs, n, 4, 2),
+            K.ARRIVED: torch.tensor(arrived),
+            K.COLLIDED: torch.tensor(collided),
         },
         batch_size=[3, envs],
     )
     td = ctrl(td)
-    action = td.get(ACTION)
+    action = td.get(K.ACTION)
     assert action.shape == (3, envs, n, 2) and action.dtype == torch.float32
     a = action.numpy().astype(float)
     assert np.isfinite(a).all()
@@ -176,7 +167,7 @@ def test_module_batches_zeroes_static_and_respects_limits(name):
 
 def test_bad_input_names_the_field():
     td = make_td([[1, 1, 0], [3, 3, 0]], [[5, 5], [6, 6]], [SQUARE, SQUARE])
-    td.set(GOAL, torch.zeros(1, 2, 3, dtype=torch.float64))
+    td.set(K.GOAL, torch.zeros(1, 2, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="goal"):
         OrcaController()(td)
     with pytest.raises(ValueError, match="margin_m"):
@@ -253,7 +244,7 @@ def test_orca_reciprocity():
     assert dv[0] == pytest.approx(0.5 * u[0, 1], abs=1e-6)
     # The controller turns mirror-symmetric robots identically in their own frames.
     td = make_td([[2, 5, 0], [8, 5, math.pi]], [[8, 5], [2, 5]], [SQUARE, SQUARE], [[1, 0], [1, 0]])
-    a = OrcaController()(td).get(ACTION)[0]
+    a = OrcaController()(td).get(K.ACTION)[0]
     assert torch.allclose(a[0], a[1], atol=1e-5)
 
 
@@ -265,13 +256,13 @@ def test_orca_avoids_static_obstacle_part():
     wall_poly = shapely.Polygon(wall)
     for _ in range(200):
         ctrl(td)
-        a = td.get(ACTION)[0].numpy()
-        s = td.get(STATE)[0].numpy().copy()
+        a = td.get(K.ACTION)[0].numpy()
+        s = td.get(K.STATE)[0].numpy().copy()
         s[:, 0] += 0.1 * a[:, 0] * np.cos(s[:, 2])
         s[:, 1] += 0.1 * a[:, 0] * np.sin(s[:, 2])
         s[:, 2] += 0.1 * a[:, 1]
-        td.set(STATE, torch.tensor(s[None]))
-        td.set(VELOCITY, torch.tensor(a[None]))
+        td.set(K.STATE, torch.tensor(s[None]))
+        td.set(K.VELOCITY, torch.tensor(a[None]))
         assert not world_polygons(td)[0].intersects(wall_poly)
 
 
@@ -396,9 +387,9 @@ def test_avocado_resets_robot_state_on_jump():
     for _ in range(5):
         simulate(td, ctrl, 1, override={1: (1.0, 0.0)})
     assert abs(ctrl._alpha[0, 0, 1]) > 1e-3
-    s = td.get(STATE).clone()
+    s = td.get(K.STATE).clone()
     s[0, 1, :2] = torch.tensor([5.0, 9.0])  # respawned elsewhere
-    td.set(STATE, s)
+    td.set(K.STATE, s)
     ctrl(td)
     # One fresh opinion step from 0: only the noise and one Δt of drift.
     assert abs(ctrl._alpha[0, 0, 1]) < 0.05 and abs(ctrl._alpha[0, 1, 0]) < 0.05
@@ -481,6 +472,6 @@ def test_vo_polytope_falls_back_to_time_to_collision_penalty(monkeypatch):
     ]
     goals = [[9.0, 5.0]] + [[5 - 3 * math.cos(a), 5 - 3 * math.sin(a)] for a in angles]
     td = make_td(states, goals, [SQUARE] * 6, [[0.5, 0.0]] + [[1.0, 0.0]] * 5)
-    action = VOPolytopeController()(td).get(ACTION)[0].numpy()
+    action = VOPolytopeController()(td).get(K.ACTION)[0].numpy()
     assert calls and np.isfinite(action).all()
     assert abs(action[0, 0] - 0.5) <= 0.2 + 1e-6

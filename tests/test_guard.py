@@ -12,10 +12,10 @@ from torchrl.envs.utils import step_mdp
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict import make_env
 from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.controllers import make_controller
 from srl_mpc_tensordict.dynamics import apply_command_limits, unicycle_step
 from srl_mpc_tensordict.geometry.polygon import pad_polygons, random_polygon, to_world
 from srl_mpc_tensordict.modules.guard import GUARD, BrakeGuard
-from srl_mpc_tensordict.modules.registry import make_controller
 
 LIM = RobotLimits()
 
@@ -200,7 +200,7 @@ def test_guard_is_a_stage_of_every_mpc_controller_by_default_and_off_in_the_lite
 def test_noise_perturbation_shows_the_guard_the_shifted_neighbours():
     """The guard reads raw neighbour states, so under the noise perturbation it sees them shifted
     as the MPC's GSFs do (SPEC §7), not the true positions."""
-    from srl_mpc_tensordict.envs.perturbations import NoisyNeighbourStates, make_perturbation
+    from srl_mpc_tensordict.perturbations import NoisyNeighbourStates, make_perturbation
 
     ctrl, _ = make_perturbation("noise", 0.1, make_controller("manual_mpc"))
     last = _flat(ctrl)[-1]
@@ -227,7 +227,7 @@ def test_delay_compensation_runs_the_guard_from_the_predicted_state_and_queues_i
     """With --compensate-delay the guard sits inside DelayCompensatedMPC: it checks the command
     from where the robot will be when the command is applied, and the FIFO holds the guarded
     command (what the env's ActionDelay will apply), not the MPC's."""
-    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+    from srl_mpc_tensordict.perturbations import DelayCompensatedMPC, make_perturbation
 
     comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
     stage = comp.module[-1]

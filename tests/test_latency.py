@@ -6,8 +6,8 @@ from torchrl.envs.utils import step_mdp
 
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict import make_controller, make_env
-from srl_mpc_tensordict.envs.perturbations import make_perturbation
 from srl_mpc_tensordict.modules.latency import LATENCY, LatencyAdaptiveMPC
+from srl_mpc_tensordict.perturbations import make_perturbation
 
 
 def _rollout(ctrl, transforms=(), steps=40, n=8, seed=1000):

@@ -12,11 +12,11 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.config import RobotLimits
+from srl_mpc_tensordict.controllers import make_controller
 from srl_mpc_tensordict.dynamics import apply_command_limits, unicycle_step
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.geometry import to_world
 from srl_mpc_tensordict.geometry.polygon import pad_polygons
-from srl_mpc_tensordict.modules.registry import make_controller
 from srl_mpc_tensordict.perception import Perception
 
 
@@ -138,6 +138,9 @@ def test_perception_specs_and_missing_keys():
     td = env.reset()
     assert td.get(K.GSF_DISTANCE).shape == (1, 2, 5, ctrl.formulation.horizon)
     assert td.get(K.START).tolist() == [[[2.0, 5.0], [8.0, 5.0]]]
+    rollout = env.rollout(3, ctrl)  # the README's recipe
+    assert rollout.get(K.ACTION).shape == (1, 3, 2, 2)
+    assert (rollout.get(("next",) + K.STATE)[0, -1, :, 0] - torch.tensor([2.0, 8.0])).abs().max() > 0
 
     class NoGoal(UserCrowd):
         def _observation(self):

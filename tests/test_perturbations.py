@@ -11,16 +11,16 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from srl_mpc_tensordict import keys as K
+from srl_mpc_tensordict.controllers import Controller, make_controller
 from srl_mpc_tensordict.envs import WorldConfig, make_env
-from srl_mpc_tensordict.envs.perturbations import (
+from srl_mpc_tensordict.modules.mpc import SRLMPCModule
+from srl_mpc_tensordict.perturbations import (
     ActionDelay,
     DelayedParamsMPC,
     NeighbourPositionNoise,
     PerceptionNoise,
     make_perturbation,
 )
-from srl_mpc_tensordict.modules.mpc import SRLMPCModule
-from srl_mpc_tensordict.modules.registry import Controller, make_controller
 
 SQ = [[-0.2, -0.2], [0.2, -0.2], [0.2, 0.2], [-0.2, 0.2]]
 # Two squares facing each other along x, 0.6 m apart, goals far away (nobody arrives).
@@ -312,7 +312,7 @@ def test_noise_perturbs_orca():
 def test_delay_compensation_predicts_the_state_the_env_reaches(k):
     """Oracle: the simulator. The state the compensated MPC plans from at step t is where the env
     puts the robot at step t + K, after applying the K queued commands."""
-    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+    from srl_mpc_tensordict.perturbations import DelayCompensatedMPC, make_perturbation
 
     robots = [{"start": [1, 5, 0.3], "goal": [9, 5], "footprint": SQ},
               {"start": [5, 1, 1.5], "goal": [5, 9], "footprint": SQ}]
@@ -335,7 +335,7 @@ def test_delay_compensation_predicts_the_state_the_env_reaches(k):
 
 
 def test_delay_compensation_changes_the_plan_and_refuses_baselines():
-    from srl_mpc_tensordict.envs.perturbations import make_perturbation
+    from srl_mpc_tensordict.perturbations import make_perturbation
 
     plain, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"))
     comp, _ = make_perturbation("action_delay", 2, make_controller("manual_mpc"), compensate=True)
@@ -350,7 +350,7 @@ def test_delay_compensation_uses_only_the_robots_own_queued_commands():
     commands; changing the other robots' queued commands leaves its command unchanged."""
     import math
 
-    from srl_mpc_tensordict.envs.perturbations import DelayCompensatedMPC, make_perturbation
+    from srl_mpc_tensordict.perturbations import DelayCompensatedMPC, make_perturbation
 
     robots = []
     for i in range(4):

@@ -302,7 +302,7 @@ def test_flatten_keeps_agents_layout(batch_and_module):
 
 
 def test_shipped_policy_loads_by_default_and_drives():
-    from srl_mpc_tensordict.modules.registry import make_controller
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.policy import DEFAULT_CHECKPOINT
 
     assert DEFAULT_CHECKPOINT.is_file(), "the shipped policy file is missing"
@@ -325,7 +325,7 @@ def test_untrained_policy_from_manual_initial_lambda_is_manual_mpc():
     from torchrl.envs.utils import step_mdp
 
     from srl_mpc_tensordict.config import MANUAL_INITIAL, Formulation
-    from srl_mpc_tensordict.modules.registry import make_controller
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.policy import deployed_controller
 
     torch.manual_seed(3)

@@ -10,8 +10,8 @@ import pytest
 import yaml
 
 from lightning_jobs.robustness import check_rows, load_thresholds, main
-from srl_mpc_tensordict.envs.perturbations import SWEEP_LEVELS
 from srl_mpc_tensordict.evaluation.tables import PAPER_ROBUST
+from srl_mpc_tensordict.perturbations import SWEEP_LEVELS
 
 SMOKE = ["--controller", "manual_mpc", "--robots", "3", "--max-steps", "12", "--num-envs", "2"]
 

@@ -33,9 +33,9 @@ def main(argv=None):
     p.add_argument("--margin", type=float, default=0.1, help="disc margin per robot [m]")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.envs import make_env
     from srl_mpc_tensordict.evaluation.runner import run_episodes
-    from srl_mpc_tensordict.modules.registry import make_controller
 
     ctrl = make_controller(args.controller)
     env = make_env("random_polygon", n_robots=args.robots, num_envs=min(16, args.episodes),

@@ -33,10 +33,10 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=1000)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.envs import make_env
     from srl_mpc_tensordict.evaluation.runner import run_episodes
     from srl_mpc_tensordict.geometry import to_world
-    from srl_mpc_tensordict.modules.registry import make_controller
 
     # A diagnostic: it reads the env's per-robot state (private attributes) after each chunk.
     kw = {"checkpoint": args.checkpoint} if args.checkpoint else {}

@@ -16,10 +16,10 @@ import numpy as np
 import shapely
 import torch
 
+from srl_mpc_tensordict.controllers import make_controller
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.evaluation.runner import run_episodes
 from srl_mpc_tensordict.geometry import to_world
-from srl_mpc_tensordict.modules.registry import make_controller
 
 torch.set_num_threads(1)
 n, e0, e1, seed = (int(a) for a in sys.argv[1:5])

@@ -26,7 +26,6 @@ Modes: ``"evaluation"`` (one episode per world; it ends when every robot arrived
 from __future__ import annotations
 
 import functools
-import math
 
 import numpy as np
 import torch
@@ -41,6 +40,7 @@ from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.gsf import nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
 from ..perception.perceiver import Perceiver, Scene
+from .reward import crowd_reward
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
 
 
@@ -59,7 +59,7 @@ class PolygonCrowdEnv(EnvBase):
     """
 
     batch_locked = True
-    # Optional perception model (envs/perturbations.py): a callable
+    # Optional perception model (perturbations.py): a callable
     # (env, robot_world (B,N,T+1,V,2), nominal_states (B,N,T+1,3), active (B,N)) -> GSF that
     # replaces the exact GSFs the controller observes; the simulator itself stays exact.
     observation_noise = None
@@ -110,8 +110,26 @@ class PolygonCrowdEnv(EnvBase):
         self.obstacle_vertices = max([4] + [len(o) for o in probe.obstacles])
         self.seed = seed
         self._next_episode = 0
+        self._allocate(num_envs, n_robots)
+        f = self.formulation
+        if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
+            raise ValueError(f"Formulation: detour_goal_shift_m={f.detour_goal_shift_m} must be < the "
+                             f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
+        # Everything the controllers read beyond the raw state (nominal, reference with the
+        # detour, sensing, GSFs) comes from the perception stage, the same one that
+        # ``perception.Perception`` runs on any other env.
+        self.perceiver = Perceiver(num_envs, n_robots, self.formulation, self.limits, self.param_space,
+                                   extent_m=(-1.0, self.world.size_m + 1.0))
+        # The last observation's contact distances, which a partial training reset reuses for
+        # the worlds it did not redraw (``_observe(worlds=...)``).
+        self._last_nearest = None
+        self._allow_done_after_reset = mode == "evaluation"
+        self._make_spec()
+
+    def _allocate(self, b: int, n: int) -> None:
+        """The physical state of B worlds of N robots, and the episode statistics (zeros)."""
         # The env holds N robots' physical state as tensors (like VMAS); the tensordict is the view.
-        b, n, v = num_envs, n_robots, self.max_vertices
+        v = self.max_vertices
         f64 = torch.float64
         self._state = torch.zeros(b, n, 3, dtype=f64)
         self._vel = torch.zeros(b, n, 2, dtype=f64)
@@ -142,20 +160,6 @@ class PolygonCrowdEnv(EnvBase):
             # contacts found only between the control instants (continuous check)
             "swept_contacts": torch.zeros(b, dtype=torch.long),
         }
-        f = self.formulation
-        if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
-            raise ValueError(f"Formulation: detour_goal_shift_m={f.detour_goal_shift_m} must be < the "
-                             f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
-        # Everything the controllers read beyond the raw state (nominal, reference with the
-        # detour, sensing, GSFs) comes from the perception stage, the same one that
-        # ``perception.Perception`` runs on any other env.
-        self.perceiver = Perceiver(b, n, self.formulation, self.limits, self.param_space,
-                                   extent_m=(-1.0, self.world.size_m + 1.0))
-        # The last observation's contact distances, which a partial training reset reuses for
-        # the worlds it did not redraw (``_observe(worlds=...)``).
-        self._last_nearest = None
-        self._allow_done_after_reset = mode == "evaluation"
-        self._make_spec()
 
     # ------------------------------------------------------------------ specs
     def _make_spec(self):
@@ -351,8 +355,9 @@ class PolygonCrowdEnv(EnvBase):
         finished = (self._arrived | self._collided).all(1)
         return finished | (self._world_steps >= self.world.max_steps)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        lim, rc = self.limits, self.reward_cfg
+    def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The step's ``(B, N, 2)`` commands as float64; a clear error when missing, misshaped
+        or not finite for an active robot."""
         b, n = self.batch_size[0], self.n_robots
         action = tensordict.get(K.ACTION, None)
         if action is None:
@@ -362,11 +367,27 @@ class PolygonCrowdEnv(EnvBase):
             raise ValueError(f"env.step: {K.ACTION!r} has shape {tuple(action.shape)}; expected "
                              f"(B, N, 2) = {(b, n, 2)}")
         action = action.to(torch.float64)
-        active = ~(self._arrived | self._collided)
-        bad = ~torch.isfinite(action).all(-1) & active
+        bad = ~torch.isfinite(action).all(-1) & ~(self._arrived | self._collided)
         if bad.any():
             where = [tuple(x) for x in bad.nonzero().tolist()]
             raise ValueError(f"agents.action is not finite for (world, robot) {where[:10]}")
+        return action
+
+    def _contacts(self, state_before: torch.Tensor, active: torch.Tensor):
+        """World vertices (B, N, V, 2), nearest distances (B, N) and contacts (B, N) bool after
+        the move from ``state_before`` (continuous over the step when configured)."""
+        world_v = to_world(self._foot, self._state)
+        nearest, contact = self._nearest(world_v)
+        if self.world.continuous_collisions:
+            swept = self._swept_contacts(state_before, active) & ~contact
+            self.stats["swept_contacts"] += (swept & active).sum(1)
+            contact = contact | swept
+        return world_v, nearest, contact
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lim, rc = self.limits, self.reward_cfg
+        action = self._checked_action(tensordict)
+        active = ~(self._arrived | self._collided)
         self.perceiver.take_commands(tensordict)
         v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
         state_before = self._state
@@ -381,16 +402,10 @@ class PolygonCrowdEnv(EnvBase):
         st["speed_sq_sum"] += v.square() * active
         st["active_frames"] += active.long()
 
-        world_v = to_world(self._foot, self._state)
-        nearest, contact = self._nearest(world_v)
-        if self.world.continuous_collisions:
-            swept = self._swept_contacts(state_before, active) & ~contact
-            st["swept_contacts"] += (swept & active).sum(1)
-            contact = contact | swept
+        world_v, nearest, contact = self._contacts(state_before, active)
         new_col = contact & active
         d_goal_after = (self._state[..., :2] - self._goal).norm(dim=-1)
-        at_goal = d_goal_after < self.world.goal_tolerance_m
-        new_arr = at_goal & active & ~new_col
+        new_arr = (d_goal_after < self.world.goal_tolerance_m) & active & ~new_col
         self._collided |= new_col
         self._arrived |= new_arr
         stopped = self._arrived | self._collided
@@ -401,28 +416,26 @@ class PolygonCrowdEnv(EnvBase):
         st["arrivals"] += new_arr.sum(1)
         st["collisions"] += new_col.sum(1)
 
-        d_safe = self.perceiver.params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m
-        d_near = nearest.clamp_max(1e6)
-        ratio = torch.log(d_safe / d_near.clamp_min(rc.eps_d_m)) / math.log(rc.d_safe_max_m / rc.d_safe_min_m)
-        l_safe = (d_near < d_safe) * ratio.clamp(0.0, 1.0)
-        reward = (rc.arrival * new_arr - rc.collision * new_col - rc.step * active
-                  - rc.safe * l_safe * active)
-        if rc.progress:
-            reward = reward + rc.progress * (d_goal_before - d_goal_after) * active
         slow = active & ~stopped & (v.abs() < rc.stall_speed_mps)
         self._slow_steps = torch.where(slow, self._slow_steps + 1, torch.zeros_like(self._slow_steps))
-        if rc.stall or rc.world_stall:
-            stalled = self._slow_steps >= rc.stall_steps
-            reward = (reward - rc.stall * stalled
-                      - rc.world_stall * stalled.any(1, keepdim=True) * active)
-
+        reward = crowd_reward(
+            rc, arrived=new_arr, collided=new_col, active=active, nearest=nearest,
+            d_safe=self.perceiver.params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m,
+            progress_m=d_goal_before - d_goal_after, stalled=self._slow_steps >= rc.stall_steps)
         out = self._observe(world_v=world_v, nearest=nearest)
+        reward = self._set_done(out, active, stopped, new_arr | new_col, reward)
+        out.set(K.REWARD, reward[..., None].float())  # after the training-only timeout penalty
+        return out
+
+    def _set_done(self, out: TensorDictBase, active, stopped, ended, reward) -> torch.Tensor:
+        """Write the done flags of the mode into ``out``; returns the reward with the
+        training-only timeout penalty. ``ended``: (B, N) robots that arrived or collided now."""
         if self.mode == "training":
             timeout = active & ~stopped & (self._robot_steps >= self.world.max_steps)
-            st["timeouts"] += timeout.sum(1)
-            if rc.timeout:
-                reward = reward - rc.timeout * timeout
-            term = (new_arr | new_col)[..., None]
+            self.stats["timeouts"] += timeout.sum(1)
+            if self.reward_cfg.timeout:
+                reward = reward - self.reward_cfg.timeout * timeout
+            term = ended[..., None]
             trunc = (timeout | self._training_world_end()[:, None])[..., None] & ~term
             out.set(K.TERMINATED, term)
             out.set(K.TRUNCATED, trunc)
@@ -437,8 +450,7 @@ class PolygonCrowdEnv(EnvBase):
             out.set("terminated", finished)
             out.set("truncated", limit & ~finished)
             out.set("done", finished | limit)
-        out.set(K.REWARD, reward[..., None].float())  # after the training-only timeout penalty
-        return out
+        return reward
 
     def _swept_contacts(self, state_before: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` bool: robots that touched another robot or an obstacle part at some time

@@ -14,6 +14,15 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: str | Path, dpi: int = 120) -> Path:
+    """Lay out, write and close ``fig``; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def outcome_bars(rows: list[dict], path: str | Path) -> Path:
     """Stacked success / collision / timeout bars per controller, one panel per N."""
     plt = _plt()
@@ -33,11 +42,7 @@ def outcome_bars(rows: list[dict], path: str | Path) -> Path:
         ax.set_title(f"N = {n}", fontsize=9)
     axes[0][0].set_ylabel("%")
     axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def success_vs_n(rows: list[dict], path: str | Path) -> Path:
@@ -51,11 +56,7 @@ def success_vs_n(rows: list[dict], path: str | Path) -> Path:
     ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def success_vs_level(rows: list[dict], path: str | Path) -> Path:
@@ -78,11 +79,7 @@ def success_vs_level(rows: list[dict], path: str | Path) -> Path:
         ax.set_xlabel("σ [m]" if kind == "noise" else "K [steps]")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success %")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def lambda_over_episode(frames: list[dict], path: str | Path, title: str = "") -> Path | None:
@@ -109,8 +106,4 @@ def lambda_over_episode(frames: list[dict], path: str | Path, title: str = "") -
             ax.set_yscale("log")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, dpi=110)

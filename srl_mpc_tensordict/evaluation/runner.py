@@ -11,8 +11,8 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
-from .diagnostics import CAUSES, episode_cause
 from ..config import check_int
+from .diagnostics import CAUSES, episode_cause
 
 COLUMNS = ("controller", "scenario", "robots", "episodes", "seed", "success", "collision", "timeout",
            "time_mean", "time_std", "speed_mean", "speed_std", "path_mean", "path_std")
@@ -182,11 +182,11 @@ def evaluate(
         progress: show a tqdm bar.
         env_kwargs: extra ``make_env`` keywords.
         compensate_delay: with ``perturbation="action_delay"``, plan from the state the queued
-            commands lead to (:class:`~srl_mpc_tensordict.envs.perturbations.DelayCompensatedMPC`).
+            commands lead to (:class:`~srl_mpc_tensordict.perturbations.DelayCompensatedMPC`).
         **controller_overrides: passed to ``make_controller``.
     """
+    from ..controllers import make_controller
     from ..envs import make_env
-    from ..modules.registry import make_controller
 
     episodes = check_int("evaluate", "episodes", episodes, 1)
     n_robots = check_int("evaluate", "n_robots", n_robots, 1)
@@ -208,7 +208,7 @@ def evaluate(
     kwargs = {**env_kw, **kwargs}
     transforms = []
     if perturbation is not None:
-        from ..envs.perturbations import make_perturbation
+        from ..perturbations import make_perturbation
 
         controller, transforms = make_perturbation(perturbation, level, controller, seed=seed,
                                                    compensate=compensate_delay)

@@ -118,6 +118,47 @@ def nearest_and_contact(
     return nearest, nearest <= 0.0
 
 
+def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows, visible,
+          distance_horizon) -> torch.Tensor:
+    """(B, N, N + M) each robot's minimum exact distance to each candidate object over steps
+    k = 1..``distance_horizon`` (inf for objects pruned as never among its ``k_keep`` closest)."""
+    b, o = geoms.shape[0], geoms.shape[1]
+    rank = torch.full((b, n, o), float("inf"), dtype=rob_center.dtype)
+    for k in range(1, distance_horizon + 1):
+        center = rob_center[:, :, k]
+        radius = rob_radius[:, :, k]
+        if obs_center is not None:
+            center = torch.cat([center, obs_center], 1)
+            radius = torch.cat([radius, obs_radius], 1)
+        pairs = _candidate_pairs(center, radius, n, k_keep, rows, visible)
+        if not len(pairs):
+            continue
+        d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, o), dtype=rank.dtype)
+        cur = rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]]
+        rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]] = torch.minimum(cur, d)
+    return rank
+
+
+def _shortest_lines(geoms, bi, ii, jj, o: int, dtype) -> torch.Tensor:
+    """(P, T, 2) ego point − neighbour point of shapely's shortest line for each pair
+    (bi, ii, jj) at steps k = 1..T (``geoms`` (B, O, T+1) polygons)."""
+    # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
+    # solve each unordered pair once.
+    horizon = geoms.shape[2] - 1
+    lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
+    codes, inverse = torch.unique((bi * o + lo) * o + hi, return_inverse=True)
+    ub = (codes // (o * o)).numpy()
+    ua = ((codes // o) % o).numpy()
+    uc = (codes % o).numpy()
+    ks = np.arange(1, horizon + 1)
+    ego = geoms[ub[:, None], ua[:, None], ks[None, :]]  # (U, T)
+    nbr = geoms[ub[:, None], uc[:, None], ks[None, :]]
+    lines = shapely.shortest_line(ego.ravel(), nbr.ravel())
+    pts = torch.as_tensor(shapely.get_coordinates(lines), dtype=dtype).view(len(codes), horizon, 2, 2)
+    sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
+    return (pts[:, :, 0] - pts[:, :, 1])[inverse] * sign
+
+
 def compute_gsf(
     robot_world: torch.Tensor,
     robot_body: torch.Tensor,
@@ -180,20 +221,8 @@ def compute_gsf(
     if n + m < 2 or not rows.any():
         return GSF(neighbor, direction, distance)
 
-    # Rank by min distance over k = 1..distance_horizon.
-    rank = torch.full((b, n, n + m), float("inf"), dtype=dtype)
-    for k in range(1, distance_horizon + 1):
-        center = rob_center[:, :, k]
-        radius = rob_radius[:, :, k]
-        if m:
-            center = torch.cat([center, obs_center], 1)
-            radius = torch.cat([radius, obs_radius], 1)
-        pairs = _candidate_pairs(center, radius, n, k_keep, rows, visible)
-        if not len(pairs):
-            continue
-        d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, n + m), dtype=dtype)
-        cur = rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]]
-        rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]] = torch.minimum(cur, d)
+    rank = _rank(geoms, rob_center, rob_radius, obs_center if m else None,
+                 obs_radius if m else None, n, k_keep, rows, visible, distance_horizon)
     kk = min(k_keep, n + m - 1)
     top = rank.topk(kk, dim=-1, largest=False)
     valid = torch.isfinite(top.values)
@@ -204,21 +233,7 @@ def compute_gsf(
         return GSF(neighbor, direction, distance)
     bi, ii, slot = sel[:, 0], sel[:, 1], sel[:, 2]
     jj = neighbor[bi, ii, slot]
-    # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
-    # solve each unordered pair once.
-    o = n + m
-    lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
-    codes, inverse = torch.unique((bi * o + lo) * o + hi, return_inverse=True)
-    ub = (codes // (o * o)).numpy()
-    ua = ((codes // o) % o).numpy()
-    uc = (codes % o).numpy()
-    ks = np.arange(1, t1)
-    ego = geoms[ub[:, None], ua[:, None], ks[None, :]]  # (U, T)
-    nbr = geoms[ub[:, None], uc[:, None], ks[None, :]]
-    lines = shapely.shortest_line(ego.ravel(), nbr.ravel())
-    pts = torch.as_tensor(shapely.get_coordinates(lines), dtype=dtype).view(len(codes), horizon, 2, 2)
-    sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
-    diff = (pts[:, :, 0] - pts[:, :, 1])[inverse] * sign  # ego point − neighbour point
+    diff = _shortest_lines(geoms, bi, ii, jj, n + m, dtype)  # ego point − neighbour point
     dist = diff.norm(dim=-1)
     mu = diff / dist.clamp_min(1e-12)[..., None]
 

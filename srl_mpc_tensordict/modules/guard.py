@@ -327,6 +327,24 @@ class BrakeGuard(TensorDictModuleBase):
             td.set(K.PLAN_STATES, torch.where(m, bs.to(plan_s.dtype), plan_s))
 
     # ------------------------------------------------------------------ geometry
+    def _obstacle_candidates(self, obstacles, foot, ego, r, active, m) -> tuple:
+        """The (robot, obstacle part, step) triples whose swept discs come within ``m`` + tol:
+        (ego body, obstacle vertices, ego at k, ego at k + 1, 0, 0, flat row, margin), each
+        stacked over the triples (an obstacle part does not move: its pose is 0)."""
+        n = ego.shape[1]
+        e0, e1 = ego[:, :, :-1, :2], ego[:, :, 1:, :2]
+        ov = obstacles.detach().cpu().to(torch.float64)  # (B, M, W, 2)
+        oc = ov.mean(-2)
+        orad = (ov - oc[..., None, :]).norm(dim=-1).amax(-1)  # (B, M)
+        near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
+                                oc[:, None, :, None], oc[:, None, :, None],
+                                orad[:, None, :, None], m + self.tol_m)
+        near &= active[:, :, None, None]
+        bi, i, j, k = near.nonzero().unbind(-1)
+        zero = torch.zeros(len(bi), 3, dtype=ego.dtype)
+        return (foot[bi, i], ov[bi, j], ego[bi, i, k], ego[bi, i, k + 1], zero, zero, bi * n + i,
+                torch.full((len(bi),), self.margin_m, dtype=torch.float64))  # the exact map
+
     def _unsafe(self, td, foot, ego, hyps, active, seen, margin) -> torch.Tensor:
         """(B, N) bool: A_i (``ego`` (B, N, L+1, 3)) comes within the margin of a sensed robot's
         hypothesis (``hyps``: (B, N, L+1, 3) each) at an instant k = 1..L, touches one between
@@ -354,23 +372,9 @@ class BrakeGuard(TensorDictModuleBase):
             thr.append(margin[bi])
         obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
-            ov = obstacles.detach().cpu().to(torch.float64)  # (B, M, W, 2)
-            oc = ov.mean(-2)
-            orad = (ov - oc[..., None, :]).norm(dim=-1).amax(-1)  # (B, M)
-            near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
-                                    oc[:, None, :, None], oc[:, None, :, None],
-                                    orad[:, None, :, None], m + self.tol_m)
-            near &= active[:, :, None, None]
-            bi, i, j, k = near.nonzero().unbind(-1)
-            zero = torch.zeros(len(bi), 3, dtype=ego.dtype)
-            body_a.append(foot[bi, i])
-            body_b.append(ov[bi, j])
-            a0.append(ego[bi, i, k])
-            a1.append(ego[bi, i, k + 1])
-            c0.append(zero)
-            c1.append(zero)
-            rows.append(bi * n + i)
-            thr.append(torch.full((len(bi),), self.margin_m, dtype=torch.float64))  # exact map
+            for out, x in zip((body_a, body_b, a0, a1, c0, c1, rows, thr),
+                              self._obstacle_candidates(obstacles, foot, ego, r, active, m)):
+                out.append(x)
         flat = torch.cat(rows)
         if not len(flat):
             return unsafe

@@ -12,7 +12,7 @@ Its estimate is the d with the fewest, the smallest on a tie. Usually one step o
 motion is enough: a robot that starts from rest sees zero velocity after commanding a speed-up.
 
 With an estimate d > 0 the robot plans and guards from where its own queued commands take it
-(the d commands it issued last, as :class:`~srl_mpc_tensordict.envs.perturbations.
+(the d commands it issued last, as :class:`~srl_mpc_tensordict.perturbations.
 DelayCompensatedMPC` does for a known K). The MPC starts from that predicted state and velocity;
 the guard checks the command from there against the neighbours' hypotheses advanced d steps
 (``BrakeGuard.guard(..., lead_steps=d)``). Every robot estimates its own d, so robots are

@@ -349,7 +349,7 @@ class Perceiver:
             worlds: (B,) bool, partial training resets only: the worlds whose state changed
                 since the last call (the others repeat its shapely and detour results);
             gsf_fn: optional perception model ``(robot_world, nominal_states, active) -> GSF``
-                that replaces the exact GSFs (e.g. ``envs/perturbations.py``'s noise).
+                that replaces the exact GSFs (e.g. ``perturbations.py``'s noise).
 
         Returns:
             ``{"nominal": {...}, "reference": {...}, "gsf": {...}, "observation": {...},

@@ -132,11 +132,13 @@ def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: 
     """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC
     (→ its guard), carrying the formulation and the λ space (initial λ) its envs must use."""
     from ..modules.params import ParameterUpdate
-    from ..modules.registry import Controller, mpc_stages
+    from ..modules.stack import controller_stack
 
-    return Controller("srl_mpc", DeterministicActor(policy.actor), ParameterUpdate(params),
-                      *mpc_stages(policy.mpc, policy.guard), formulation=formulation,
-                      params=params, limits=policy.mpc.limits)
+    if policy.mpc.formulation != formulation:
+        raise ValueError("deployed_controller: the policy's MPC was built with another "
+                         "formulation than the one given")
+    return controller_stack("srl_mpc", [DeterministicActor(policy.actor), ParameterUpdate(params)],
+                            policy.mpc, policy.guard, params=params)
 
 
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,

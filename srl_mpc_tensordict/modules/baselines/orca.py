@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from srl_mpc_tensordict.config import RobotLimits
+from srl_mpc_tensordict.config import RobotLimits, check_positive
 from srl_mpc_tensordict.modules.baselines.heading import HolonomicBaseline, Scene, circumradius
 
 # RVO2 treats lines as parallel below this |det| (float32 build); we keep its value so that the
@@ -300,15 +300,9 @@ class OrcaController(HolonomicBaseline):
             raise ValueError(
                 f"OrcaController: static_as={static_as!r}; allowed: 'agent', 'obstacle'"
             )
-        for name, value in (
-            ("neighbor_dist_m", neighbor_dist_m),
-            ("time_horizon_s", time_horizon_s),
-            ("time_horizon_obst_s", time_horizon_obst_s),
-        ):
-            if not value > 0:
-                raise ValueError(f"OrcaController: {name}={value} must be > 0")
-        if radius_margin_m < 0:
-            raise ValueError(f"OrcaController: radius_margin_m={radius_margin_m} must be >= 0")
+        check_positive("OrcaController", {"radius_margin_m": radius_margin_m},
+                       neighbor_dist_m=neighbor_dist_m, time_horizon_s=time_horizon_s,
+                       time_horizon_obst_s=time_horizon_obst_s)
         self.radius_margin_m = float(radius_margin_m)
         self.neighbor_dist_m = float(neighbor_dist_m)
         self.max_neighbors = max_neighbors

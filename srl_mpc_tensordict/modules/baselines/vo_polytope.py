@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from srl_mpc_tensordict.config import RobotLimits
+from srl_mpc_tensordict.config import RobotLimits, check_positive
 from srl_mpc_tensordict.dynamics import wrap_angle
 from srl_mpc_tensordict.modules.baselines.heading import HolonomicBaseline, Scene, circumradius
 
@@ -190,16 +190,9 @@ class VOPolytopeController(HolonomicBaseline):
         **kwargs,
     ):
         super().__init__(limits, **kwargs)
-        for name, value in (
-            ("neighbor_dist_m", neighbor_dist_m),
-            ("window_mps", window_mps),
-            ("grid_step_mps", grid_step_mps),
-            ("penalty_weight", penalty_weight),
-        ):
-            if not value > 0:
-                raise ValueError(f"VOPolytopeController: {name}={value} must be > 0")
-        if margin_m < 0:
-            raise ValueError(f"VOPolytopeController: margin_m={margin_m} must be >= 0")
+        check_positive("VOPolytopeController", {"margin_m": margin_m},
+                       neighbor_dist_m=neighbor_dist_m, window_mps=window_mps,
+                       grid_step_mps=grid_step_mps, penalty_weight=penalty_weight)
         self.margin_m = float(margin_m)
         self.neighbor_dist_m = float(neighbor_dist_m)
         self.penalty_weight = float(penalty_weight)

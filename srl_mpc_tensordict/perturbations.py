@@ -33,8 +33,10 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.envs import Transform
 
-from .. import keys as K
-from ..geometry.gsf import GSF, compute_gsf
+from . import keys as K
+from .geometry.gsf import GSF, compute_gsf
+from .modules.guard import BrakeGuard
+from .modules.latency import LatencyAdaptiveMPC, plan_from_queue
 
 PERTURBATIONS = ("noise", "action_delay", "param_delay")
 # Paper sweep levels (SPEC §7): σ [m] for noise, K [steps] for the delays.
@@ -364,8 +366,6 @@ class DelayCompensatedMPC(_DelayedMPCStage):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.steps == 0:
             return self.mpc(tensordict)
-        from ..modules.latency import plan_from_queue
-
         vel = tensordict.get(K.VELOCITY)
         if self._queue is None or self._queue.shape[1:] != vel.shape:
             self._queue = torch.zeros(self.steps, *vel.shape, dtype=vel.dtype, device=vel.device)
@@ -409,8 +409,6 @@ def _merge_guard(module: nn.Module) -> nn.Module:
     :class:`_GuardedMPC` (the module itself where there is none). A
     :class:`~srl_mpc_tensordict.modules.latency.LatencyAdaptiveMPC` gives up its stages: a known
     delay is compensated instead of estimated."""
-    from ..modules.guard import BrakeGuard
-    from ..modules.latency import LatencyAdaptiveMPC
 
     if not isinstance(module, TensorDictSequential) or isinstance(module.module, nn.ModuleDict):
         return module

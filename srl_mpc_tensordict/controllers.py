@@ -10,9 +10,10 @@ from __future__ import annotations
 import dataclasses
 import numbers
 
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase
 
-from ..config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
+from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
+from .modules.stack import Controller, controller_stack, mpc_stages  # noqa: F401 (public)
 
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
 BASELINES = ("orca", "avocado", "vo_polytope")
@@ -22,48 +23,6 @@ CONTROLLERS = MPC_CONTROLLERS + BASELINES
 MANUAL_PARAMS = (0.01, 10.0, 0.2)
 RULE_BASE_PARAMS = (0.01, 10.0, 0.30)
 RULE_SWITCHED_PARAMS = (1.0, 0.1, 0.20)
-
-
-class Controller(TensorDictSequential):
-    """A named controller pipeline; ``reset()`` clears per-episode state of its modules."""
-
-    def __init__(self, name: str, *modules, formulation: Formulation | None = None,
-                 params: ParamSpace | None = None, limits: RobotLimits | None = None):
-        super().__init__(*modules)
-        self.name = name
-        self.formulation = formulation
-        self.params = params
-        self.limits = limits or RobotLimits()
-
-    def perception(self, extent_m: tuple[float, float] = (-1.0, 11.0), pad_vertices: int = 9):
-        """The TorchRL transform that gives this controller, on any env exposing the raw keys
-        (state, velocity, goal, footprint; see ``perception/transforms.py``), everything it
-        reads: ``TransformedEnv(my_env, ctrl.perception())``. It runs the perception of
-        ``PolygonCrowdEnv``, with this controller's formulation, limits and initial λ.
-        ``extent_m``: the detour's grid [m] (the workspace and a margin); ``pad_vertices``:
-        see :class:`~srl_mpc_tensordict.perception.transforms.Perception`."""
-        from torchrl.envs import Compose
-
-        from ..perception.transforms import Perception
-
-        return Compose(Perception(self.formulation, self.limits, self.params, extent_m=extent_m,
-                                  pad_vertices=pad_vertices))
-
-    def env_kwargs(self) -> dict:
-        """``make_env`` keywords this controller needs: the ``formulation`` its env must produce
-        observations for and, for a learned controller, the λ ``params`` (initial value) it was
-        trained with."""
-        out = {}
-        if self.formulation is not None:
-            out["formulation"] = self.formulation
-        if self.params is not None:
-            out["params"] = self.params
-        return out
-
-    def reset(self):
-        for m in self.module:
-            if hasattr(m, "reset"):
-                m.reset()
 
 
 def _formulation(formulation, fields: dict) -> Formulation:
@@ -109,7 +68,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     if name in BASELINES:
         if formulation not in (None, "default"):
             raise ValueError(f"controller={name!r} has no MPC formulation; got {formulation!r}")
-        from . import baselines
+        from .modules import baselines
 
         cls = {"orca": baselines.OrcaController, "avocado": baselines.AvocadoController,
                "vo_polytope": baselines.VOPolytopeController}[name]
@@ -119,9 +78,9 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
         overrides.setdefault("neighbor_dist_m", SENSING_RANGE_M)
         return Controller(name, cls(limits, **overrides), formulation=Formulation(), limits=limits)
 
-    from .guard import BrakeGuard
-    from .mpc import SRLMPCModule
-    from .params import ConstantParams, StuckRuleParams
+    from .modules.guard import BrakeGuard
+    from .modules.mpc import SRLMPCModule
+    from .modules.params import ConstantParams, StuckRuleParams
 
     names = {f.name for f in dataclasses.fields(Formulation)}
     f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
@@ -130,7 +89,7 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args", "rollout_solver")
               if k in overrides}
     if name == "srl_mpc":
-        from ..policy import load_srl_mpc
+        from .policy import load_srl_mpc
 
         checkpoint = overrides.pop("checkpoint", None)
         if overrides:
@@ -150,18 +109,5 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
             raise ValueError(f"make_controller({name!r}): unknown options {sorted(overrides)}")
         w = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), MANUAL_PARAMS))
         params = ConstantParams(*w)
-    stages = mpc_stages(SRLMPCModule(form, limits, **mpc_kw),
-                        BrakeGuard.for_formulation(form, limits))
-    return Controller(name, params, *stages, formulation=form, limits=limits)
-
-
-def mpc_stages(mpc, guard: list) -> list:
-    """The MPC stage and its guard (a list of 0 or 1), as the controller runs them: wrapped in
-    :class:`~srl_mpc_tensordict.modules.latency.LatencyAdaptiveMPC` where the MPC's formulation
-    sets ``latency_max_steps``."""
-    steps = mpc.formulation.latency_max_steps
-    if not steps:
-        return [mpc, *guard]
-    from .latency import LatencyAdaptiveMPC
-
-    return [LatencyAdaptiveMPC(mpc, guard[0] if guard else None, max_steps=steps)]
+    return controller_stack(name, [params], SRLMPCModule(form, limits, **mpc_kw),
+                            BrakeGuard.for_formulation(form, limits))
