@@ -1,5 +1,6 @@
 """Per-cause failure breakdown (``evaluation/diagnostics.py``) against hand-placed worlds."""
 
+import pytest
 import torch
 
 from srl_mpc_tensordict import make_env
@@ -41,8 +42,11 @@ def test_causes_of_successes_and_collisions():
 
 
 def test_tables_state_the_protocol_and_put_families_side_by_side():
-    from srl_mpc_tensordict.evaluation.tables import (protocol_line, results_markdown,
-                                                      side_by_side_markdown)
+    from srl_mpc_tensordict.evaluation.tables import (
+        protocol_line,
+        results_markdown,
+        side_by_side_markdown,
+    )
 
     row = {"controller": "srl_mpc", "robots": 25, "episodes": 100, "seed": 9000,
            "scenario": "random_polygon", "success": 91.0, "collision": 0.0, "timeout": 9.0,
@@ -54,3 +58,56 @@ def test_tables_state_the_protocol_and_put_families_side_by_side():
     assert "seed 9000 (test family)" in md and line in md
     table = side_by_side_markdown({"seed 100": [dict(row, success=99.0)], "test": [row]})
     assert "| srl_mpc | 25 | 99 / 0 / 9 | 91 / 0 / 9 | 92 / 6 / 2 |" in table
+
+
+def test_unfinished_robots_reads_the_public_keys_against_shapely():
+    """A parked square, an unfinished robot whose goal sits on the parked footprint, and a
+    collided one (not unfinished): the fields against direct shapely and numpy values."""
+    import math
+
+    import shapely
+    import torch
+    from tensordict import TensorDict
+
+    from srl_mpc_tensordict.evaluation.diagnostics import unfinished_robots
+
+    sq = torch.tensor([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]], dtype=torch.float64)
+    state = torch.tensor([[[5.0, 5.0, 0.0], [5.5, 5.0, 0.0], [8.0, 8.0, 0.0]]])
+    agents = TensorDict({
+        "state": state, "footprint": sq.expand(1, 3, 4, 2).clone(),
+        "goal": torch.tensor([[[5.0, 5.0], [5.1, 5.0], [1.0, 1.0]]]),
+        "arrived": torch.tensor([[[True], [False], [False]]]),
+        "collided": torch.tensor([[[False], [False], [True]]]),
+        "mpc_params": torch.tensor([[[0.01, 10.0, 0.2], [0.5, 4.0, 0.25], [1.0, 1.0, 0.2]]]),
+        "velocity": torch.tensor([[[0.0, 0.0], [0.03, -0.2], [0.0, 0.0]]]),
+    }, batch_size=[1, 3])
+    rows = unfinished_robots(TensorDict({"agents": agents}, batch_size=[1]), [7])
+    assert [r["robot"] for r in rows] == [1]
+    r = rows[0]
+    parked = shapely.box(4.9, 4.9, 5.1, 5.1)
+    me = shapely.box(5.4, 4.9, 5.6, 5.1)
+    assert r["episode"] == 7
+    assert r["d_goal_m"] == pytest.approx(0.4)
+    assert r["radius_m"] == pytest.approx(math.sqrt(0.02))
+    assert (r["w_p"], r["w_u"], r["d_safe_m"]) == pytest.approx((0.5, 4.0, 0.25))
+    assert (r["v_mps"], r["w_radps"]) == pytest.approx((0.03, -0.2))
+    assert r["d_parked_m"] == pytest.approx(me.distance(parked))
+    assert r["d_unfinished_m"] == math.inf  # the collided robot is not unfinished
+    assert r["goal_to_parked_m"] == pytest.approx(shapely.Point(5.1, 5.0).distance(parked))
+    assert r["parked_within_1m"] == 1
+    # |goal − parked centre| = 0.1 < 2·0.1414 + 2·0.1 − 0.3: out of a disc planner's reach.
+    assert r["goal_disc_blocked"] is True
+
+
+def test_diagnose_job_runs_and_summarises(capsys, repo_root):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose", repo_root / "lightning_jobs" / "diagnose.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    rows = job.main(["--controller", "manual_mpc", "--robots", "4", "--episodes", "2",
+                     "--num-envs", "2", "--seed", "validation"])
+    out = capsys.readouterr().out
+    assert "manual_mpc N=4: 2 episodes, S/C/T" in out
+    assert out.splitlines()[0].startswith("episode robot d_goal_m")
+    assert len(out.splitlines()) == len(rows) + 2

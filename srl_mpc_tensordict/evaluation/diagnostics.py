@@ -54,3 +54,64 @@ def episode_cause(base, w: int, outcome: str, swept_contacts: int, near_m: float
 
 
 __all__ = ["CAUSES", "episode_cause"]
+
+
+# Fields of :func:`unfinished_robots`, in print order.
+UNFINISHED_FIELDS = ("episode", "robot", "d_goal_m", "radius_m", "w_p", "w_u", "d_safe_m", "v_mps",
+                     "w_radps", "d_parked_m", "d_unfinished_m", "goal_to_parked_m",
+                     "parked_within_1m", "goal_disc_blocked")
+
+
+def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> list[dict]:
+    """Every robot that neither arrived nor collided, read from the public keys of the final
+    observation ``td`` (the ``"next"`` of an episode's last step; batch (B, N)).
+
+    Per robot (``UNFINISHED_FIELDS``): its distance to its goal, circumscribed radius, λ at the
+    end, last (v, ω), the shapely distances to the nearest parked robot and to the nearest other
+    unfinished robot (inf = none), the distance from its goal point to the nearest parked
+    footprint, how many parked footprints lie within 1 m of that goal, and whether the goal lies
+    inside the disc a disc-based planner (ORCA, AVOCADO) keeps free round a parked robot
+    (circumscribed radius + ``disc_margin_m`` each, less the 0.3 m arrival tolerance), which
+    such a planner can never reach.
+
+    Args:
+        td: final observation; episodes: (B,) the episode index of each world (the first
+            ``len(episodes)`` worlds are read).
+    """
+    from .. import keys as K
+
+    state = td.get(K.STATE).double()
+    foot = td.get(K.FOOTPRINT).double()
+    goal = td.get(K.GOAL).double().numpy()
+    arrived = td.get(K.ARRIVED)[..., 0].numpy()
+    collided = td.get(K.COLLIDED)[..., 0].numpy()
+    lam = td.get(K.MPC_PARAMS).double().numpy()
+    vel = td.get(K.VELOCITY).double().numpy()
+    world = to_world(foot, state).numpy()
+    radius = foot.norm(dim=-1).amax(-1).numpy()
+    pos = state[..., :2].numpy()
+    rows = []
+    for w, ep in enumerate(episodes):
+        polys = shapely.polygons(world[w])
+        parked = np.nonzero(arrived[w])[0]
+        open_ = np.nonzero(~arrived[w] & ~collided[w])[0]
+        for i in open_:
+            def nearest(idx, geom, i=i, polys=polys):
+                d = [geom.distance(polys[j]) for j in idx if j != i]
+                return min(d) if d else float("inf")
+
+            g = shapely.Point(goal[w, i])
+            disc = np.linalg.norm(goal[w, i] - pos[w, parked], axis=-1) \
+                < radius[w, i] + radius[w, parked] + 2 * disc_margin_m - 0.3
+            rows.append({
+                "episode": int(ep), "robot": int(i),
+                "d_goal_m": float(np.linalg.norm(pos[w, i] - goal[w, i])),
+                "radius_m": float(radius[w, i]),
+                "w_p": float(lam[w, i, 0]), "w_u": float(lam[w, i, 1]), "d_safe_m": float(lam[w, i, 2]),
+                "v_mps": float(vel[w, i, 0]), "w_radps": float(vel[w, i, 1]),
+                "d_parked_m": nearest(parked, polys[i]), "d_unfinished_m": nearest(open_, polys[i]),
+                "goal_to_parked_m": nearest(parked, g),
+                "parked_within_1m": int(sum(g.distance(polys[j]) < 1.0 for j in parked)),
+                "goal_disc_blocked": bool(disc.any()),
+            })
+    return rows

@@ -3,7 +3,7 @@
 The paper's robots track a reference *path* (SPEC §4) but the paper does not say where that path
 comes from. With a straight path to the goal, the main cause of timeouts at N ≥ 20 is a robot
 that stops in front of parked robots lying across its line to the goal (measured with
-``results/srl_mpc/diagnose_stalls.py``): the MPC's 0.5 s horizon cannot see a way round them.
+``lightning_jobs/diagnose.py``): the MPC's 0.5 s horizon cannot see a way round them.
 Parked robots and obstacle parts never move, so a global planner over them is cheap and exact
 enough: ``Formulation.detour = True`` turns this on (off in the literal reading and by default).
 
