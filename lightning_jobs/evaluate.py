@@ -4,8 +4,16 @@
     python lightning_jobs/evaluate.py --controllers manual_mpc rule_mpc dist_mpc \
         --scenario random_polygon --robots 10 15 20 25 --episodes 100 --seed test --out results/main/test_9000
 
+    python lightning_jobs/evaluate.py --config experiments/main_test.yaml   # a committed table
+
+``--config FILE``: a YAML file of these options (keys as the flags' names with ``_``, e.g.
+``num_envs: 8``); unknown keys are refused, and flags given on the command line override it.
+The committed tables are made from the files under ``experiments/``.
+
 Every cell is logged to MLflow (default ``sqlite:///mlflow.db`` in the working directory,
-``MLFLOW_TRACKING_URI`` or ``--tracking-uri`` override it).
+``MLFLOW_TRACKING_URI`` or ``--tracking-uri`` override it). OUT gets ``results.csv``,
+``results.md``, the plots and ``manifest.json`` (the command, commit, options, machine, date and
+wall time that made them).
 """
 
 from __future__ import annotations
@@ -19,6 +27,29 @@ from pathlib import Path
 import torch
 
 from srl_mpc_tensordict.seeds import resolve_seed
+
+
+def _apply_config(p: argparse.ArgumentParser, argv) -> None:
+    """Defaults from ``--config FILE`` (YAML), checked against the parser's options."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(argv)
+    if not known.config:
+        return
+    import yaml
+
+    path = Path(known.config)
+    if not path.is_file():
+        raise SystemExit(f"evaluate.py: --config {path}: no such file")
+    cfg = yaml.safe_load(path.read_text()) or {}
+    dests = {a.dest for a in p._actions} - {"help", "config"}
+    unknown = sorted(set(cfg) - dests)
+    if unknown:
+        raise SystemExit(f"evaluate.py: --config {path}: unknown keys {unknown}; known: "
+                         f"{sorted(dests)}")
+    if "seed" in cfg:
+        cfg["seed"] = resolve_seed(cfg["seed"])
+    p.set_defaults(**cfg)
 
 
 def parse_args(argv=None):
@@ -69,6 +100,8 @@ def parse_args(argv=None):
                    help="keep the cells already in OUT/results.csv (same controller, scenario, N, "
                         "episodes, seed, perturbation level) and run only the missing ones; the "
                         "CSV must come from the same settings (checkpoint, formulation)")
+    p.add_argument("--config", help="YAML file of these options (flags override it)")
+    _apply_config(p, argv)
     return p.parse_args(argv)
 
 
@@ -161,6 +194,7 @@ def main(argv=None):
         read_csv,
         results_markdown,
         write_csv,
+        write_manifest,
     )
     from srl_mpc_tensordict.tracking import start_job_run
 
@@ -223,12 +257,14 @@ def main(argv=None):
             pool.shutdown()
         (out / "results.md").write_text(results_markdown(rows, "Evaluation", command, commit)
                                          + f"\nWall time: {time.time() - t_start:.0f} s\n")
+        write_manifest(out / "manifest.json", command, commit, vars(args), time.time() - t_start)
         outcome_bars(rows, out / "outcomes.png")
         success_vs_n(rows, out / "success_vs_n.png")
         if run is not None:
             import mlflow
 
-            for f in ("results.csv", "results.md", "outcomes.png", "success_vs_n.png"):
+            for f in ("results.csv", "results.md", "outcomes.png", "success_vs_n.png",
+                      "manifest.json"):
                 mlflow.log_artifact(str(out / f))
             # The table itself, which the MLflow UI shows (and compares across runs) as a table.
             cols = sorted({k for r in rows for k in r})

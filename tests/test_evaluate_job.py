@@ -3,6 +3,8 @@
 import csv
 import json
 
+import pytest
+
 from lightning_jobs.evaluate import main
 
 BASE = ["--episodes", "1", "--gifs", "0", "--no-mlflow", "--threads", "1", "--seed", "100"]
@@ -138,3 +140,25 @@ def test_recorded_episodes_get_a_lambda_plot(tmp_path):
     assert plot.is_file() and Image.open(plot).size[0] > 500
     assert (tmp_path / "manual_mpc_N3_ep0.gif").is_file()
     assert not (tmp_path / "orca_N3_ep0_lambda.png").exists()  # no λ without an MPC
+
+
+def test_config_file_sets_options_flags_override_and_a_manifest_is_written(tmp_path):
+    import json
+
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text("controllers: [orca]\nrobots: [3]\nepisodes: 2\nseed: validation\n"
+                   f"out: {tmp_path / 'a'}\n")
+    rows = main(["--config", str(cfg), "--no-mlflow", "--gifs", "0", "--num-envs", "2"])
+    assert [(r["controller"], r["robots"], r["episodes"], r["seed"]) for r in rows] == \
+        [("orca", 3, 2, 1000)]
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["options"]["controllers"] == ["orca"] and manifest["options"]["seed"] == 1000
+    assert manifest["command"].startswith("python lightning_jobs/evaluate.py --config")
+    assert {"commit", "machine", "date_utc", "wall_s"} <= set(manifest)
+    # a flag given on the command line wins over the file
+    rows = main(["--config", str(cfg), "--robots", "4", "--no-mlflow", "--gifs", "0",
+                 "--out", str(tmp_path / "b")])
+    assert [r["robots"] for r in rows] == [4]
+    cfg.write_text("controller: orca\n")
+    with pytest.raises(SystemExit, match=r"unknown keys \['controller'\]; known: .*'controllers'"):
+        main(["--config", str(cfg)])

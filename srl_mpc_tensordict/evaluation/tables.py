@@ -180,3 +180,25 @@ def robustness_markdown(rows: list[dict], command: str | None = None) -> str:
         lines.append(f"| {sub[0]['controller']} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def write_manifest(path, command: str, commit: str, options: dict, wall_s: float) -> None:
+    """``manifest.json`` beside a results folder: what made it (command, commit, every option),
+    on what machine (OS, CPUs, Python, torch), when (UTC) and in how long [s]."""
+    import datetime
+    import json
+    import os
+    import platform
+
+    import torch
+
+    data = {
+        "command": command, "commit": commit,
+        "options": {k: v for k, v in options.items()},
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "torch": torch.__version__},
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "wall_s": round(wall_s, 1),
+    }
+    Path(path).write_text(json.dumps(data, indent=1, default=str) + "\n")
