@@ -10,11 +10,10 @@ from __future__ import annotations
 import dataclasses
 import numbers
 
-from tensordict.nn import TensorDictModuleBase
-
 from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
 from .modules.stack import Controller, controller_stack, mpc_stages  # noqa: F401 (public)
 
+# The built-in controllers (``register_controller`` adds more).
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
 BASELINES = ("orca", "avocado", "vo_polytope")
 CONTROLLERS = MPC_CONTROLLERS + BASELINES
@@ -62,52 +61,136 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     Returns:
         A :class:`Controller` (a ``TensorDictSequential``) writing ``("agents","action")``.
     """
-    if name not in CONTROLLERS:
-        raise ValueError(f"controller={name!r} is unknown; allowed: {list(CONTROLLERS)}")
+    if name not in _BUILDERS:
+        raise ValueError(f"controller={name!r} is unknown; allowed: {list(_BUILDERS)}")
     limits = overrides.pop("limits", None) or RobotLimits()
-    if name in BASELINES:
+    build, is_mpc = _BUILDERS[name]
+    if not is_mpc:
         if formulation not in (None, "default"):
             raise ValueError(f"controller={name!r} has no MPC formulation; got {formulation!r}")
+        return build(limits, **overrides)
+    names = {f.name for f in dataclasses.fields(Formulation)}
+    f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
+    mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args", "rollout_solver")
+              if k in overrides}
+    return build(formulation, f_fields, limits, mpc_kw, **overrides)
+
+
+def register_controller(name: str, mpc: bool):
+    """Register a controller builder under ``name`` (a decorator), for :func:`make_controller`.
+
+    An MPC builder is called as ``build(formulation, formulation_fields, limits, mpc_kw,
+    **options)``; ``formulation`` is the preset name, a ``Formulation`` or None,
+    ``formulation_fields`` the ``Formulation`` fields given, ``mpc_kw`` the solver options. Any
+    other builder is called as ``build(limits, **options)``. Both return a :class:`Controller`.
+    """
+    def deco(fn):
+        if name in _BUILDERS:
+            raise ValueError(f"register_controller: {name!r} is registered already")
+        _BUILDERS[name] = (fn, mpc)
+        return fn
+
+    return deco
+
+
+_BUILDERS: dict[str, tuple] = {}
+
+
+def _no_options(name: str, options: dict) -> None:
+    if options:
+        raise ValueError(f"make_controller({name!r}): unknown options {sorted(options)}")
+
+
+def _fixed_mpc(name, formulation, f_fields, limits, mpc_kw, lam_stage):
+    from .modules.guard import BrakeGuard
+    from .modules.mpc import SRLMPCModule
+
+    form = _formulation(formulation, f_fields)
+    return controller_stack(name, [lam_stage], SRLMPCModule(form, limits, **mpc_kw),
+                            BrakeGuard.for_formulation(form, limits))
+
+
+def _lambda(name: str, options: dict, defaults: tuple) -> tuple:
+    lam = {k: options.pop(k) for k in ("w_p", "w_u", "d_safe") if k in options}
+    _check_lambda(name, lam)
+    return tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), defaults))
+
+
+@register_controller("manual_mpc", mpc=True)
+def _manual_mpc(formulation, f_fields, limits, mpc_kw, **options):
+    from .modules.params import ConstantParams
+
+    w = _lambda("manual_mpc", options, MANUAL_PARAMS)
+    _no_options("manual_mpc", options)
+    return _fixed_mpc("manual_mpc", formulation, f_fields, limits, mpc_kw, ConstantParams(*w))
+
+
+@register_controller("rule_mpc", mpc=True)
+def _rule_mpc(formulation, f_fields, limits, mpc_kw, **options):
+    from .modules.params import StuckRuleParams
+
+    base = _lambda("rule_mpc", options, RULE_BASE_PARAMS)
+    stage = StuckRuleParams(base=base, switched=RULE_SWITCHED_PARAMS, **options)
+    return _fixed_mpc("rule_mpc", formulation, f_fields, limits, mpc_kw, stage)
+
+
+@register_controller("dist_mpc", mpc=True)
+def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
+    from .modules.params import ConstantParams
+
+    w = _lambda("dist_mpc", options, MANUAL_PARAMS)
+    _no_options("dist_mpc", options)
+    f_fields = {"penalty": "distance", **f_fields}
+    return _fixed_mpc("dist_mpc", formulation, f_fields, limits, mpc_kw, ConstantParams(*w))
+
+
+@register_controller("srl_mpc", mpc=True)
+def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
+    from .policy import load_srl_mpc
+
+    _no_options("srl_mpc", options)
+    # formulation None = the one stored in the checkpoint (what the policy was trained with).
+    return load_srl_mpc(checkpoint, formulation=formulation, limits=limits, **mpc_kw, **f_fields)
+
+
+def _vo(name: str, cls_name: str):
+    def build(limits, **options):
         from .modules import baselines
 
-        cls = {"orca": baselines.OrcaController, "avocado": baselines.AvocadoController,
-               "vo_polytope": baselines.VOPolytopeController}[name]
         # Decentralised (SPEC §9): a VO robot reads the robots within the sensing range only
         # (their centres within it; the MPC's rule, ``geometry/sensing.py``, also counts a
         # robot whose footprint reaches into it, so the VO robots never see more).
-        overrides.setdefault("neighbor_dist_m", SENSING_RANGE_M)
-        return Controller(name, cls(limits, **overrides), formulation=Formulation(), limits=limits)
+        options.setdefault("neighbor_dist_m", SENSING_RANGE_M)
+        return Controller(name, getattr(baselines, cls_name)(limits, **options),
+                          formulation=Formulation(), limits=limits)
 
-    from .modules.guard import BrakeGuard
-    from .modules.mpc import SRLMPCModule
-    from .modules.params import ConstantParams, StuckRuleParams
+    register_controller(name, mpc=False)(build)
 
-    names = {f.name for f in dataclasses.fields(Formulation)}
-    f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
-    if name == "dist_mpc":
-        f_fields.setdefault("penalty", "distance")
-    mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args", "rollout_solver")
-              if k in overrides}
-    if name == "srl_mpc":
-        from .policy import load_srl_mpc
 
-        checkpoint = overrides.pop("checkpoint", None)
-        if overrides:
-            raise ValueError(f"make_controller('srl_mpc'): unknown options {sorted(overrides)}")
-        # formulation None = the one stored in the checkpoint (what the policy was trained with).
-        return load_srl_mpc(checkpoint, formulation=formulation, limits=limits, **mpc_kw,
-                            **f_fields)
-    form = _formulation(formulation, f_fields)
-    lam = {k: overrides.pop(k) for k in ("w_p", "w_u", "d_safe") if k in overrides}
-    _check_lambda(name, lam)
-    if name == "rule_mpc":
-        base = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), RULE_BASE_PARAMS))
-        params: TensorDictModuleBase = StuckRuleParams(base=base, switched=RULE_SWITCHED_PARAMS,
-                                                       **overrides)
-    else:
-        if overrides:
-            raise ValueError(f"make_controller({name!r}): unknown options {sorted(overrides)}")
-        w = tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), MANUAL_PARAMS))
-        params = ConstantParams(*w)
-    return controller_stack(name, [params], SRLMPCModule(form, limits, **mpc_kw),
-                            BrakeGuard.for_formulation(form, limits))
+_vo("orca", "OrcaController")
+_vo("avocado", "AvocadoController")
+_vo("vo_polytope", "VOPolytopeController")
+
+
+def controller_from_file(path, **overrides):
+    """A controller from a YAML file: ``controller: NAME`` plus its options, e.g.
+
+        controller: manual_mpc
+        formulation: default      # a preset (MPC controllers)
+        w_u: 5.0                  # λ, Formulation fields, solver options, constructor keywords
+
+    ``overrides`` win over the file. ``configs/controllers/`` holds one file per controller with
+    its defaults."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"controller_from_file: {path}: no such file")
+    cfg = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(cfg, dict) or "controller" not in cfg:
+        raise ValueError(f"controller_from_file: {path} must be a mapping with a 'controller' "
+                         f"key (one of {list(_BUILDERS)})")
+    cfg.update(overrides)
+    return make_controller(cfg.pop("controller"), **cfg)

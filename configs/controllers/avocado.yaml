@@ -1,0 +1,3 @@
+# avocado: AVOCADO (adaptive ORCA), circumscribed discs.
+controller: avocado
+neighbor_dist_m: 3.0
