@@ -7,30 +7,37 @@
 #   val_robots   25: at N = 20 the shipped policy already validates at 90 % with the detour, so
 #                N = 25 is where checkpoints differ.
 #   val_every    100 batches (~208 k frames).
-init_from: srl_mpc_tensordict/checkpoints/srl_mpc.pt
-frames: 1300000
-lambda0_w_p: 0.01
-lambda0_w_u: 10.0
-lambda0_d_safe: 0.2
-reward_progress: 1.0
-reward_barrier: fixed
-reward_timeout: 20.0
-init_log_scale: -1.5
-n_robots: 20
-num_envs: 4
-collector: multisync
-workers: 2
+#
 # 2 workers × 13 steps × 4 worlds × 20 robots = 2,080 frames and 2 minibatches per PPO batch,
 # as when these weights were trained (frames_per_batch then counted per worker: 1000).
-frames_per_batch: 2000
-minibatch: 1000
-val_robots: 25
-val_episodes: 32
-val_every: 100
-ckpt_every: 20
-out_dir: outputs/train_v5
-run_name: srl-mpc-detour
 # The detour in the loop (the point of this stage).
-detour: true
 # Trained before the braking guard existed: keep it off to reproduce the weights.
-guard: false
+ppo:
+  frames: 1300000
+  frames_per_batch: 2000
+  minibatch: 1000
+  init_log_scale: -1.5
+  init_from: srl_mpc_tensordict/checkpoints/srl_mpc.pt
+collector:
+  collector: multisync
+  workers: 2
+  num_envs: 4
+task:
+  n_robots: 20
+  lambda0_w_p: 0.01
+  lambda0_w_u: 10.0
+  lambda0_d_safe: 0.2
+reward:
+  progress: 1.0
+  barrier: fixed
+  timeout: 20.0
+formulation:
+  detour: true
+  guard: false
+run:
+  val_every: 100
+  val_episodes: 32
+  val_robots: 25
+  ckpt_every: 20
+  out_dir: outputs/train_v5
+  name: srl-mpc-detour

@@ -9,29 +9,36 @@
 #   reward_timeout  -20 when a training robot times out, so the stalls a large d_safe causes are
 #                   not free truncations (the remaining time is not observed, so GAE credits
 #                   this mostly to the last steps before the limit).
-init_from: results/srl_mpc/stage1/policy.pt
-lambda0_w_p: 0.01
-lambda0_w_u: 10.0
-lambda0_d_safe: 0.2
-reward_progress: 1.0
-reward_barrier: fixed
-reward_timeout: 20.0
-init_log_scale: -1.5
-n_robots: 20
-num_envs: 4
-collector: multisync
-workers: 2
+#
 # 2 workers × 13 steps × 4 worlds × 20 robots = 2,080 frames and 2 minibatches per PPO batch,
 # as when these weights were trained (frames_per_batch then counted per worker: 1000).
-frames_per_batch: 2000
-minibatch: 1000
-val_robots: 20
-val_episodes: 32
-val_every: 150
-ckpt_every: 20
-out_dir: outputs/train_v3
-run_name: srl-mpc-dsafe
 # Trained before the detour existed: keep it off to reproduce the shipped weights.
-detour: false
 # Trained before the braking guard existed: keep it off to reproduce the weights.
-guard: false
+ppo:
+  frames_per_batch: 2000
+  minibatch: 1000
+  init_log_scale: -1.5
+  init_from: results/srl_mpc/stage1/policy.pt
+collector:
+  collector: multisync
+  workers: 2
+  num_envs: 4
+task:
+  n_robots: 20
+  lambda0_w_p: 0.01
+  lambda0_w_u: 10.0
+  lambda0_d_safe: 0.2
+reward:
+  progress: 1.0
+  barrier: fixed
+  timeout: 20.0
+formulation:
+  detour: false
+  guard: false
+run:
+  val_every: 150
+  val_episodes: 32
+  val_robots: 20
+  ckpt_every: 20
+  out_dir: outputs/train_v3
+  name: srl-mpc-dsafe

@@ -29,7 +29,8 @@ def parse_args(argv=None):
     from srl_mpc_tensordict.training.config import build_parser, config_from_args
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", help="YAML file of TrainConfig fields")
+    p.add_argument("--config", help="YAML file of TrainConfig fields, in sections (ppo, collector, "
+                                    "task, reward, formulation, run) as configs/*.yaml, or flat")
     p.add_argument("--resume", nargs="?", const="last", default=None,
                    help="resume from a Lightning checkpoint (default: <out-dir>/checkpoints/last.ckpt)")
     p.add_argument("--export", help="also copy the best (else final) policy file to this path")
@@ -100,6 +101,7 @@ def main(argv=None):
         logger.log_hyperparams({**cfg.to_dict(), **{f"formulation.{k}": v for k, v in
                                                      vars(module.formulation).items()}})
         client.set_tag(rid, "command", command)
+        client.log_dict(rid, cfg.to_nested(), "config.yaml")  # the run's config, as a config file
     else:
         client.set_tag(rid, f"resume.{int(time.time())}", command)  # what the resume changed
 

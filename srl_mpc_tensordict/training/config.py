@@ -232,6 +232,69 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def to_nested(self) -> dict:
+        """The config as a nested mapping: sections ppo, collector, task, reward, formulation,
+        run (``configs/*.yaml``'s format; :func:`nested_to_flat` reads it back)."""
+        return flat_to_nested(self.to_dict())
+
+
+# The sections of a nested config file, and the TrainConfig field each key names. A key of a
+# section is the field's name, less the section's prefix where the field has one
+# (``reward: {progress: 1.0}`` is ``reward_progress``).
+SECTIONS: dict[str, tuple[str, ...]] = {
+    "ppo": ("frames", "frames_per_batch", "minibatch", "epochs", "gamma", "gae_lambda",
+            "clip_epsilon", "entropy_coeff", "critic_coeff", "lr", "max_grad_norm",
+            "init_log_scale", "init_from", "ppo_threads"),
+    "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
+                  "threads"),
+    "task": ("scenario", "n_robots", "seed", "lambda0_w_p", "lambda0_w_u", "lambda0_d_safe",
+             "lambda_frozen"),
+    "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
+               "reward_world_stall"),
+    "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard"),
+    "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "ckpt_every",
+            "out_dir", "tracking_uri", "experiment", "run_name"),
+}
+
+
+def _section_key(section: str, field_name: str) -> str:
+    prefix = section + "_"
+    if section == "formulation" and field_name == "formulation":
+        return "preset"
+    return field_name.removeprefix(prefix)
+
+
+def nested_to_flat(mapping: dict, where: str = "config") -> dict:
+    """TrainConfig field values from a config mapping: nested (``{ppo: {lr: 3e-4}, ...}``, the
+    format of ``configs/``) or flat (``{lr: 3e-4}``, the format before sections; both may mix).
+    Unknown sections and keys are refused with the known ones."""
+    known = {f.name for f in fields(TrainConfig)}
+    flat: dict = {}
+    for key, value in mapping.items():
+        if key in SECTIONS and isinstance(value, dict):
+            names = {_section_key(key, f): f for f in SECTIONS[key]}
+            for sub, v in value.items():
+                if sub not in names:
+                    raise ValueError(f"{where}: unknown key {key}.{sub}; allowed in {key}: "
+                                     f"{sorted(names)}")
+                flat[names[sub]] = v
+        elif key in known:
+            flat[key] = value
+        else:
+            raise ValueError(f"{where}: unknown key {key!r}; allowed: the sections "
+                             f"{sorted(SECTIONS)} or TrainConfig fields {sorted(known)}")
+    return flat
+
+
+def flat_to_nested(values: dict) -> dict:
+    """The nested form of TrainConfig field values (the inverse of :func:`nested_to_flat`)."""
+    out: dict = {}
+    for section, names in SECTIONS.items():
+        sub = {_section_key(section, f): values[f] for f in names if f in values}
+        if sub:
+            out[section] = sub
+    return out
+
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
@@ -271,14 +334,23 @@ def config_from_args(args: argparse.Namespace, config_file: str | None = None) -
         loaded = yaml.safe_load(path.read_text()) or {}
         if not isinstance(loaded, dict):
             raise ValueError(f"--config={config_file!r} must hold a mapping of TrainConfig fields")
-        known = {f.name for f in fields(TrainConfig)}
-        unknown = sorted(set(loaded) - known)
-        if unknown:
-            raise ValueError(f"--config={config_file!r}: unknown fields {unknown}; allowed: "
-                             f"{sorted(known)}")
-        values.update(loaded)
+        values.update(nested_to_flat(loaded, where=f"--config={config_file!r}"))
     for f in fields(TrainConfig):
         v = getattr(args, f.name, None)
         if v is not None:
             values[f.name] = v
     return TrainConfig(**values)
+
+
+if __name__ == "__main__":  # python -m srl_mpc_tensordict.training.config OLD.yaml > NEW.yaml
+    import sys
+
+    import yaml
+
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: python -m srl_mpc_tensordict.training.config CONFIG.yaml "
+                         "(prints it in sections)")
+    raw = yaml.safe_load(Path(sys.argv[1]).read_text()) or {}
+    values = nested_to_flat(raw, where=sys.argv[1])
+    TrainConfig(**values)  # refuse what the job would refuse
+    print(yaml.safe_dump(flat_to_nested(values), sort_keys=False), end="")

@@ -1,0 +1,78 @@
+"""TrainConfig in sections: nested config files, and the flat files before them still load."""
+
+import argparse
+
+import pytest
+import yaml
+
+from srl_mpc_tensordict.training.config import (
+    SECTIONS,
+    TrainConfig,
+    build_parser,
+    config_from_args,
+    flat_to_nested,
+    nested_to_flat,
+)
+
+FLAT = """\
+init_from: srl_mpc_tensordict/checkpoints/srl_mpc.pt
+frames: 1300000
+lambda0_w_p: 0.01
+lambda0_w_u: 10.0
+reward_progress: 1.0
+reward_barrier: fixed
+reward_timeout: 20.0
+n_robots: 20
+collector: multisync
+frames_per_batch: 2000
+val_robots: 25
+run_name: srl-mpc-detour
+detour: true
+guard: false
+formulation: default
+"""
+
+
+def _load(path, *flags):
+    args = build_parser().parse_args(list(flags))
+    return config_from_args(args, str(path))
+
+
+def test_a_flat_config_file_loads_as_its_nested_conversion(tmp_path):
+    flat, nested = tmp_path / "flat.yaml", tmp_path / "nested.yaml"
+    flat.write_text(FLAT)
+    nested.write_text(yaml.safe_dump(flat_to_nested(yaml.safe_load(FLAT))))
+    converted = yaml.safe_load(nested.read_text())
+    assert converted["reward"] == {"progress": 1.0, "barrier": "fixed", "timeout": 20.0}
+    assert converted["formulation"] == {"preset": "default", "detour": True, "guard": False}
+    assert converted["run"]["name"] == "srl-mpc-detour"
+    a, b = _load(flat), _load(nested)
+    assert a == b
+    assert (a.reward_progress, a.frames, a.detour, a.guard) == (1.0, 1_300_000, True, False)
+    assert _load(nested, "--lr", "1e-4").lr == 1e-4  # a flag wins over the file
+
+
+def test_every_field_has_one_section_and_the_round_trip_is_exact():
+    names = [n for group in SECTIONS.values() for n in group]
+    assert sorted(names) == sorted(TrainConfig.__dataclass_fields__)
+    cfg = TrainConfig(lr=1e-4, reward_stall=0.1, workers=3, val_seed=2000)
+    assert TrainConfig(**nested_to_flat(cfg.to_nested())) == cfg
+
+
+def test_committed_configs_are_nested_and_load(repo_root):
+    for path in sorted((repo_root / "configs").glob("*.yaml")):
+        data = yaml.safe_load(path.read_text())
+        assert set(data) <= set(SECTIONS), path
+        _load(path)
+
+
+def test_unknown_sections_and_keys_are_refused(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ppo:\n  learning_rate: 0.1\n")
+    with pytest.raises(ValueError, match=r"unknown key ppo.learning_rate; allowed in ppo: .*'lr'"):
+        _load(bad)
+    bad.write_text("optimizer:\n  lr: 0.1\n")
+    with pytest.raises(ValueError, match=r"unknown key 'optimizer'; allowed: the sections"):
+        _load(bad)
+    with pytest.raises(argparse.ArgumentTypeError):
+        build_parser()._option_string_actions["--detour"].type("maybe")
