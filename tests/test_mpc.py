@@ -555,3 +555,21 @@ def test_static_range_flags_only_robots_near_their_goals():
     assert (static & ~expect & clear).sum() == 0 and (expect & ~static & clear).sum() == 0
     assert expect.any() and (static != torch.gather(
         stopped[:, :, None, :].expand(-1, -1, 12, -1), 3, nbr.clamp_min(0)) & (nbr >= 0)).any()
+
+
+def test_soft_qp_structure_is_the_one_both_backends_solve():
+    """SoftQP: the increment rows D u − P u_prev are the consecutive differences the cvxpy
+    problem writes, the bounds are the limits, and the layer is built from it."""
+    from srl_mpc_tensordict.modules.mpc import SoftQP
+
+    f = Formulation()
+    qp = SoftQP.of(f, LIMITS, n_r=2 * f.horizon, n_e=3)
+    rng = np.random.default_rng(0)
+    u, u_prev = rng.normal(size=qp.n_u), rng.normal(size=2)
+    diffs = np.concatenate([u[:2] - u_prev, u[2:] - u[:-2]])
+    assert np.allclose(qp.D @ u - qp.P @ u_prev, diffs)
+    assert qp.lo.tolist() == [LIMITS.v_min_mps, -LIMITS.w_max_radps] * f.horizon
+    assert qp.delta.tolist() == [LIMITS.dv_max_mps, LIMITS.dw_max_radps] * f.horizon
+    problem, params, variables = qp.cvxpy_problem()
+    assert problem.is_dpp() and [p.name() for p in params] == ["M", "m", "u_prev", "G", "h"]
+    assert SoftQP.of(Formulation(increment_limits=False), LIMITS, 10, 0).delta is None

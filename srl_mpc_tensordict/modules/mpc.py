@@ -206,15 +206,111 @@ def condense(
     return torch.stack(lins, 1), torch.stack(consts, 1)
 
 
-def solve_qp_daqp(
-    params: Sequence[torch.Tensor], limits: RobotLimits, rho_obs: float, increment_limits: bool
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve the batched QP of :class:`SRLMPCModule` with DAQP, one problem at a time (no gradient).
+@dataclass(frozen=True)
+class SoftQP:
+    """The MPC's soft QP, written once; the cvxpylayers layer and DAQP both solve it.
 
-    The layer's problem ``min ‖M u + m‖² + (ρ/2)‖e‖²`` s.t. the input box, the increment bounds
-    ``|u_k − u_{k−1}| ≤ Δ`` (u_{−1} = ``u_prev``) and ``e ≥ 0``, ``e + G u ≥ −h`` is written as
-    DAQP's ``min ½xᵀHx + fᵀx``, ``lo ≤ x ≤ hi`` (simple bounds on x = [u, e]), ``lo_A ≤ A x ≤ hi_A``.
-    The set-up is batched in numpy; only the solver call loops (DAQP has no batch interface).
+        min_u,e  ‖M u + m‖² + (ρ/2)‖e‖²
+        s.t.     lo ≤ u ≤ hi                       (input box, u = [v_0, ω_0, …, v_{T−1}, ω_{T−1}])
+                 |D u − P u_prev| ≤ δ              (increment bounds, u_{−1} = u_prev; optional)
+                 e ≥ 0,  e + G u ≥ −h              (softened safety constraints; n_e of them)
+
+    Data ``(M, m, u_prev[, G, h])`` change every step (:meth:`SRLMPCModule.qp_parameters`);
+    the structure here depends on the formulation and the limits only.
+
+    Attributes:
+        n_u: 2T controls; n_r: rows of M; n_e: slacks; rho: ρ (``rho_obs``);
+        lo, hi: (n_u,) input bounds [m/s, rad/s]; delta: (n_u,) increment bounds, or None
+        without increment limits; D: (n_u, n_u) u_k − u_{k−1}; P: (n_u, 2) u_prev's place.
+    """
+
+    n_u: int
+    n_r: int
+    n_e: int
+    rho: float
+    lo: np.ndarray
+    hi: np.ndarray
+    delta: np.ndarray | None
+    D: np.ndarray
+    P: np.ndarray
+
+    @classmethod
+    def of(cls, formulation: Formulation, limits: RobotLimits, n_r: int, n_e: int) -> SoftQP:
+        T = formulation.horizon
+        n_u = 2 * T
+        lo = np.tile([limits.v_min_mps, -limits.w_max_radps], T).astype(np.float64)
+        hi = np.tile([limits.v_max_mps, limits.w_max_radps], T).astype(np.float64)
+        delta = (np.tile([limits.dv_max_mps, limits.dw_max_radps], T).astype(np.float64)
+                 if formulation.increment_limits else None)
+        D = np.eye(n_u) - np.eye(n_u, k=-2)  # u_k − u_{k−1}; k = 0 against u_prev
+        P = np.zeros((n_u, 2))
+        P[:2] = np.eye(2)
+        return cls(n_u, n_r, n_e, float(formulation.rho_obs), lo, hi, delta, D, P)
+
+    def cvxpy_problem(self):
+        """(problem, parameters [M, m, u_prev(, G, h)], variables [u(, e)]) for cvxpylayers."""
+        u = cp.Variable(self.n_u, name="u")
+        M = cp.Parameter((self.n_r, self.n_u), name="M")
+        m = cp.Parameter(self.n_r, name="m")
+        u_prev = cp.Parameter(2, name="u_prev")
+        # The same constraints, written per input (v, ω) and with the increments as
+        # differences: the conic solvers reach a tighter optimum from this form than from the
+        # D and P matrices (clarabel: 1e-4 m/s against an uncondensed solve, tests/test_mpc.py).
+        v, w = u[0::2], u[1::2]
+        cons = [v >= self.lo[0], v <= self.hi[0], w >= self.lo[1], w <= self.hi[1]]
+        if self.delta is not None:
+            du = cp.hstack([u[0:2] - u_prev, u[2:] - u[:-2]])  # = D u − P u_prev
+            cons += [cp.abs(du[0::2]) <= self.delta[0], cp.abs(du[1::2]) <= self.delta[1]]
+        objective = cp.sum_squares(M @ u + m)
+        params, variables = [M, m, u_prev], [u]
+        if self.n_e:
+            e = cp.Variable(self.n_e, name="e")
+            G = cp.Parameter((self.n_e, self.n_u), name="G")
+            h = cp.Parameter(self.n_e, name="h")
+            cons += [e >= 0, e >= -(G @ u + h)]
+            objective = objective + (self.rho / 2.0) * cp.sum_squares(e)
+            params += [G, h]
+            variables.append(e)
+        return cp.Problem(cp.Minimize(objective), cons), params, variables
+
+    def daqp_data(self, M, m, u_prev, G, h):
+        """DAQP's ``min ½xᵀHx + fᵀx``, ``lower ≤ [x; A x] ≤ upper`` for x = [u, e], batched
+        (numpy, float64): (H, f, A, upper, lower)."""
+        b, n_u, n_e = M.shape[0], self.n_u, G.shape[1]
+        n_x = n_u + n_e
+        inf = 1e30  # DAQP's infinity
+        H = np.zeros((b, n_x, n_x))
+        H[:, :n_u, :n_u] = 2.0 * np.einsum("bri,brj->bij", M, M)
+        H[:, n_u:, n_u:] = self.rho * np.eye(n_e)
+        f = np.zeros((b, n_x))
+        f[:, :n_u] = 2.0 * np.einsum("bri,br->bi", M, m)
+        lo = np.concatenate([self.lo, np.zeros(n_e)])
+        hi = np.concatenate([self.hi, np.full(n_e, inf)])
+        rows_A, lo_A, hi_A = [], [], []
+        if self.delta is not None:
+            D = np.zeros((n_u, n_x))
+            D[:, :n_u] = self.D
+            c = np.zeros((b, n_u))
+            c[:, :2] = u_prev
+            rows_A.append(np.broadcast_to(D, (b, n_u, n_x)))
+            lo_A.append(c - self.delta)
+            hi_A.append(c + self.delta)
+        if n_e:
+            S = np.concatenate([G, np.broadcast_to(np.eye(n_e), (b, n_e, n_e))], -1)  # e + G u
+            rows_A.append(S)
+            lo_A.append(-h)
+            hi_A.append(np.full((b, n_e), inf))
+        A = np.ascontiguousarray(np.concatenate(rows_A, 1) if rows_A else np.zeros((b, 0, n_x)))
+        upper = np.concatenate([np.broadcast_to(hi, (b, n_x))] + hi_A, 1)
+        lower = np.concatenate([np.broadcast_to(lo, (b, n_x))] + lo_A, 1)
+        return H, f, A, upper, lower
+
+
+def solve_qp_daqp(params: Sequence[torch.Tensor], qp: SoftQP) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve the batched :class:`SoftQP` with DAQP, one problem at a time (no gradient).
+
+    The set-up is batched in numpy (:meth:`SoftQP.daqp_data`); only the solver call loops (DAQP
+    has no batch interface).
 
     Args:
         params: ``(M, m, u_prev[, G, h])`` as the layer takes them: (b, r, 2T), (b, r), (b, 2),
@@ -228,39 +324,11 @@ def solve_qp_daqp(
 
     M, m, u_prev = (p.detach().cpu().numpy().astype(np.float64) for p in params[:3])
     b, _, n_u = M.shape
-    T = n_u // 2
     if len(params) > 3:
         G, h = (p.detach().cpu().numpy().astype(np.float64) for p in params[3:5])
     else:
         G, h = np.zeros((b, 0, n_u)), np.zeros((b, 0))
-    n_e = G.shape[1]
-    n_x = n_u + n_e
-    inf = 1e30  # DAQP's infinity
-    H = np.zeros((b, n_x, n_x))
-    H[:, :n_u, :n_u] = 2.0 * np.einsum("bri,brj->bij", M, M)
-    H[:, n_u:, n_u:] = rho_obs * np.eye(n_e)
-    f = np.zeros((b, n_x))
-    f[:, :n_u] = 2.0 * np.einsum("bri,br->bi", M, m)
-    lo = np.concatenate([np.tile([limits.v_min_mps, -limits.w_max_radps], T), np.zeros(n_e)])
-    hi = np.concatenate([np.tile([limits.v_max_mps, limits.w_max_radps], T), np.full(n_e, inf)])
-    rows_A, lo_A, hi_A = [], [], []
-    if increment_limits:
-        D = np.zeros((n_u, n_x))
-        D[:, :n_u] = np.eye(n_u) - np.eye(n_u, k=-2)  # u_k − u_{k−1}; k = 0 against u_prev
-        delta = np.tile([limits.dv_max_mps, limits.dw_max_radps], T)
-        c = np.zeros((b, n_u))
-        c[:, :2] = u_prev
-        rows_A.append(np.broadcast_to(D, (b, n_u, n_x)))
-        lo_A.append(c - delta)
-        hi_A.append(c + delta)
-    if n_e:
-        S = np.concatenate([G, np.broadcast_to(np.eye(n_e), (b, n_e, n_e))], -1)  # e + G u
-        rows_A.append(S)
-        lo_A.append(-h)
-        hi_A.append(np.full((b, n_e), inf))
-    A = np.ascontiguousarray(np.concatenate(rows_A, 1) if rows_A else np.zeros((b, 0, n_x)))
-    upper = np.concatenate([np.broadcast_to(hi, (b, n_x))] + hi_A, 1)
-    lower = np.concatenate([np.broadcast_to(lo, (b, n_x))] + lo_A, 1)
+    H, f, A, upper, lower = qp.daqp_data(M, m, u_prev, G, h)
     sense = np.zeros(upper.shape[1], dtype=np.int32)
     u = np.zeros((b, n_u))
     ok = np.zeros(b, dtype=bool)
@@ -390,6 +458,9 @@ class SRLMPCModule(TensorDictModuleBase):
         # weights. In the tree they would enter every state_dict and every collector weight
         # update, and Ray's weight sync cannot send sparse tensors ("Sparse CSR tensors do not
         # have is_contiguous"). Pickling (collector workers) still carries the layer.
+        f = self.formulation
+        self.qp = SoftQP.of(f, self.limits, 2 * f.horizon if cost_factor == "qr" else 5 * f.horizon,
+                            self.n_safety)
         object.__setattr__(self, "_layer", self._build_layer())
 
     # ------------------------------------------------------------------ problem
@@ -407,32 +478,7 @@ class SRLMPCModule(TensorDictModuleBase):
         from cvxpylayers.torch import CvxpyLayer
 
         # A fresh cp.Problem per layer: two layers sharing one problem return wrong solutions.
-        f, lim = self.formulation, self.limits
-        T, n_u = f.horizon, 2 * f.horizon
-        n_r = n_u if self.cost_factor == "qr" else 5 * T
-        u = cp.Variable(n_u, name="u")
-        M = cp.Parameter((n_r, n_u), name="M")
-        m = cp.Parameter(n_r, name="m")
-        u_prev = cp.Parameter(2, name="u_prev")
-        v, w = u[0::2], u[1::2]
-        cons = [v >= lim.v_min_mps, v <= lim.v_max_mps, w >= -lim.w_max_radps,
-                w <= lim.w_max_radps]
-        if f.increment_limits:
-            du = cp.hstack([u[0:2] - u_prev, u[2:] - u[:-2]])
-            dv, dw = du[0::2], du[1::2]
-            cons += [cp.abs(dv) <= lim.dv_max_mps, cp.abs(dw) <= lim.dw_max_radps]
-        objective = cp.sum_squares(M @ u + m)
-        params, variables = [M, m, u_prev], [u]
-        n_e = self.n_safety
-        if n_e:
-            e = cp.Variable(n_e, name="e")
-            G = cp.Parameter((n_e, n_u), name="G")
-            h = cp.Parameter(n_e, name="h")
-            cons += [e >= 0, e >= -(G @ u + h)]
-            objective = objective + (f.rho_obs / 2.0) * cp.sum_squares(e)
-            params += [G, h]
-            variables.append(e)
-        problem = cp.Problem(cp.Minimize(objective), cons)
+        problem, params, variables = self.qp.cvxpy_problem()
         if not problem.is_dpp():
             raise RuntimeError("SRLMPCModule: the QP is not DPP (internal error)")
         with warnings.catch_warnings():
@@ -529,8 +575,7 @@ class SRLMPCModule(TensorDictModuleBase):
         DAQP, robot by robot. Otherwise the layer; on an exception, retried robot by robot."""
         needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in params)
         if self.rollout_solver == "daqp" and not needs_grad:
-            f = self.formulation
-            return solve_qp_daqp(params, self.limits, f.rho_obs, f.increment_limits)
+            return solve_qp_daqp(params, self.qp)
         try:
             return self._call_layer(params)
         except Exception as err:  # noqa: BLE001 - any solver error must end in the fallback
