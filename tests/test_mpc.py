@@ -570,6 +570,6 @@ def test_soft_qp_structure_is_the_one_both_backends_solve():
     assert np.allclose(qp.D @ u - qp.P @ u_prev, diffs)
     assert qp.lo.tolist() == [LIMITS.v_min_mps, -LIMITS.w_max_radps] * f.horizon
     assert qp.delta.tolist() == [LIMITS.dv_max_mps, LIMITS.dw_max_radps] * f.horizon
-    problem, params, variables = qp.cvxpy_problem()
+    problem, params, _ = qp.cvxpy_problem()
     assert problem.is_dpp() and [p.name() for p in params] == ["M", "m", "u_prev", "G", "h"]
     assert SoftQP.of(Formulation(increment_limits=False), LIMITS, 10, 0).delta is None
