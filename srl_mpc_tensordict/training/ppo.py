@@ -125,10 +125,8 @@ class CollectorDataset(IterableDataset):
     ``update_weights`` takes longer than min(``stall_s``, 30 s)), the collector's worker
     processes are killed and a new collector (``make_collector(rebuild)``, the policy's current
     weights) takes over, at most ``max_rebuilds`` times; then ``CollectorStalled`` ends the run.
-    Two fresh-clone runs of the default job (of ~20 runs) stopped for good after 188 and 226
-    multisync batches: the main process waited forever in TorchRL's weight sync for a worker's
-    acknowledgement (``SharedMemWeightSyncScheme._wait_for_ack``, no timeout; gdb ``py-bt``).
-    ``stall_s`` = 0 turns the watchdog off.
+    A weight update that a worker fails to apply (``WeightSyncError``, ``training/weight_sync.py``)
+    marks the collector for replacement too. ``stall_s`` = 0 turns the watchdog off.
     """
 
     def __init__(self, make_collector, stall_s: float = 0.0, max_rebuilds: int = 3):
@@ -167,9 +165,13 @@ class CollectorDataset(IterableDataset):
 
     def update_weights(self) -> None:
         """Send the policy's new weights to the collector's workers, under the watchdog (at
-        most ``weights_s`` seconds: a healthy update takes milliseconds). TorchRL 0.14 waits
-        for each worker's acknowledgement with no timeout, and catches (and logs) the
-        watchdog's exception there, so a fired timer alone marks the collector as stalled."""
+        most ``weights_s`` seconds: a healthy update takes milliseconds). The multisync
+        collector's weight sync (``training/weight_sync.py``) raises ``WeightSyncError`` when a
+        worker fails to apply the weights or does not answer; either marks the collector as
+        stalled, so the next batch comes from a new one. (TorchRL's own scheme waits forever
+        and catches the watchdog's exception, so there a fired timer alone tells.)"""
+        from .weight_sync import WeightSyncError
+
         what = "sending the new weights to the collector"
         seconds = min(self.stall_s, self.weights_s)
         try:
@@ -177,6 +179,9 @@ class CollectorDataset(IterableDataset):
                 self.collector.update_policy_weights_()
         except CollectorStalled:
             pass
+        except WeightSyncError as err:  # a worker said why, or did not answer in time
+            self._stalled = f"{what}: {err}"
+            return
         if dog.fired:
             self._stalled = f"{what} took longer than {seconds:g} s"  # next batch: new collector
 
@@ -343,7 +348,13 @@ class PPOModule(pl.LightningModule):
         kw["frames_per_batch"] = cfg.steps_per_batch * cfg.num_envs * cfg.workers
         if cfg.collector == "ray":
             return make_ray_collector(make, self.policy.pipeline, cfg, **kw)
-        return MultiSyncCollector(make, self.policy.pipeline, num_threads=1, **kw)
+        from .weight_sync import ReportingWeightSyncScheme
+
+        # A worker that fails to take new weights is reported (and the collector replaced), not
+        # waited for forever (``training/weight_sync.py``).
+        scheme = ReportingWeightSyncScheme(ack_timeout_s=30.0)
+        return MultiSyncCollector(make, self.policy.pipeline, num_threads=1,
+                                  weight_sync_schemes={"policy": scheme}, **kw)
 
     def train_dataloader(self):
         from torch.utils.data import DataLoader
