@@ -48,7 +48,7 @@ def summarize(records: list[dict], controller: str, scenario: str, robots: int, 
     s2 = sum(r["speed_sq_sum"] for r in records)
     speed_mean = s1 / frames if frames else float("nan")
     speed_std = math.sqrt(max(s2 / frames - speed_mean**2, 0.0)) if frames else float("nan")
-    rate = lambda key: 100.0 * sum(r["outcome"] == key for r in records) / max(n, 1)  # noqa: E731
+    rate = lambda key: 100.0 * sum(r["outcome"] == key for r in records) / max(n, 1)
     causes = {f"cause_{c}": 100.0 * sum(r.get("cause") == c for r in records) / max(n, 1)
               for c in CAUSES if c != "success"}
     return {**causes,
@@ -74,6 +74,32 @@ def check_guard_matches_env(controller, env) -> None:
         if m.goal_tolerance_m != env.world.goal_tolerance_m:
             raise ValueError(f"BrakeGuard: goal_tolerance_m={m.goal_tolerance_m} differs from the "
                              f"env's world.goal_tolerance_m={env.world.goal_tolerance_m}")
+
+
+def _chunk_records(base, chunk: list[int], done_step: torch.Tensor, dt: float) -> list[dict]:
+    """Per-episode records of a finished chunk, read from the env's episode statistics."""
+    records = []
+    st = base.stats
+    for w, ep in enumerate(chunk):
+        arrived = base._arrived[w].cpu()
+        collided = bool(st["collision"][w])
+        steps = st["arrive_step"][w]
+        world_steps = int(done_step[w]) if done_step[w] >= 0 else int(base._world_steps[w])
+        outcome = "collision" if collided else "success" if bool(arrived.all()) else "timeout"
+        swept = int(st["swept_contacts"][w])
+        records.append({
+            "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
+            "collided": int(base._collided[w].sum()), "steps": world_steps,
+            # robots whose contact fell between two control instants (continuous check)
+            "swept_contacts": swept,
+            "cause": episode_cause(base, w, outcome, swept),
+            "times_s": (steps[arrived].double() * dt).numpy(),
+            "paths_m": st["path_m"][w][arrived].numpy(),
+            "speed_sum": float(st["speed_sum"][w].sum()),
+            "speed_sq_sum": float(st["speed_sq_sum"][w].sum()),
+            "active_frames": int(st["active_frames"][w].sum()),
+        })
+    return records
 
 
 def run_episodes(controller, env, episodes: list[int], record: set[int] = frozenset(),
@@ -126,26 +152,7 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
             td = step_mdp(td)
             if done[: len(chunk)].all():
                 break
-        st = base.stats
-        for w, ep in enumerate(chunk):
-            arrived = base._arrived[w].cpu()
-            collided = bool(st["collision"][w])
-            steps = st["arrive_step"][w]
-            world_steps = int(done_step[w]) if done_step[w] >= 0 else int(base._world_steps[w])
-            outcome = "collision" if collided else "success" if bool(arrived.all()) else "timeout"
-            swept = int(st["swept_contacts"][w])
-            records.append({
-                "episode": int(ep), "outcome": outcome, "arrived": int(arrived.sum()),
-                "collided": int(base._collided[w].sum()), "steps": world_steps,
-                # robots whose contact fell between two control instants (continuous check)
-                "swept_contacts": swept,
-                "cause": episode_cause(base, w, outcome, swept),
-                "times_s": (steps[arrived].double() * dt).numpy(),
-                "paths_m": st["path_m"][w][arrived].numpy(),
-                "speed_sum": float(st["speed_sum"][w].sum()),
-                "speed_sq_sum": float(st["speed_sq_sum"][w].sum()),
-                "active_frames": int(st["active_frames"][w].sum()),
-            })
+        records += _chunk_records(base, chunk, done_step, dt)
         if progress is not None:
             progress.update(len(chunk))
     return records, frames, ctrl_ms

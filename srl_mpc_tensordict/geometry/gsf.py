@@ -159,6 +159,34 @@ def _shortest_lines(geoms, bi, ii, jj, o: int, dtype) -> torch.Tensor:
     return (pts[:, :, 0] - pts[:, :, 1])[inverse] * sign
 
 
+def _overlap_features(overlap, mu, dist, bi, ii, jj, n, rob_center, obs_center, signed_overlap,
+                      nominal_states, robot_body, robot_world, obstacle_world) -> None:
+    """Overlapping or touching pairs (``overlap`` (P, T) bool): μ̄ = the normalised centroid
+    difference, d̄ = Φ(μ̄) ≤ 0 with ``signed_overlap``, else 0 (``mu``, ``dist`` in place)."""
+    dtype = mu.dtype
+    p_idx, k_idx = overlap.nonzero(as_tuple=True)
+    ego_c = rob_center[bi[p_idx], ii[p_idx], k_idx + 1]
+    j_o = jj[p_idx]
+    is_rob = j_o < n
+    nbr_c = torch.empty_like(ego_c)
+    if is_rob.any():
+        nbr_c[is_rob] = rob_center[bi[p_idx][is_rob], j_o[is_rob], k_idx[is_rob] + 1]
+    if (~is_rob).any():
+        nbr_c[~is_rob] = obs_center[bi[p_idx][~is_rob], j_o[~is_rob] - n]
+    cd = ego_c - nbr_c
+    cn = cd.norm(dim=-1, keepdim=True)
+    fallback = torch.tensor([1.0, 0.0], dtype=dtype).expand_as(cd)
+    mu_o = torch.where(cn > 1e-12, cd / cn.clamp_min(1e-12), fallback)
+    mu[p_idx, k_idx] = mu_o
+    if signed_overlap:
+        ego_state = nominal_states[bi[p_idx], ii[p_idx], k_idx + 1]
+        body = robot_body[bi[p_idx], ii[p_idx]]
+        nbr_world = _object_world(robot_world, obstacle_world, bi[p_idx], j_o, k_idx + 1, n)
+        dist[p_idx, k_idx] = separation_along(mu_o, body, ego_state, nbr_world).clamp_max(0.0)
+    else:
+        dist[p_idx, k_idx] = 0.0
+
+
 def compute_gsf(
     robot_world: torch.Tensor,
     robot_body: torch.Tensor,
@@ -196,7 +224,7 @@ def compute_gsf(
     Returns:
         :class:`GSF` with T = nominal horizon.
     """
-    b, n, t1, v, _ = robot_world.shape
+    b, n, t1 = robot_world.shape[:3]
     horizon = t1 - 1
     dtype = robot_world.dtype
     m = 0 if obstacle_world is None else obstacle_world.shape[1]
@@ -239,27 +267,9 @@ def compute_gsf(
 
     overlap = dist <= 1e-9
     if overlap.any():
-        p_idx, k_idx = overlap.nonzero(as_tuple=True)
-        ego_c = rob_center[bi[p_idx], ii[p_idx], k_idx + 1]
-        j_o = jj[p_idx]
-        is_rob = j_o < n
-        nbr_c = torch.empty_like(ego_c)
-        if is_rob.any():
-            nbr_c[is_rob] = rob_center[bi[p_idx][is_rob], j_o[is_rob], k_idx[is_rob] + 1]
-        if (~is_rob).any():
-            nbr_c[~is_rob] = obs_center[bi[p_idx][~is_rob], j_o[~is_rob] - n]
-        cd = ego_c - nbr_c
-        cn = cd.norm(dim=-1, keepdim=True)
-        fallback = torch.tensor([1.0, 0.0], dtype=dtype).expand_as(cd)
-        mu_o = torch.where(cn > 1e-12, cd / cn.clamp_min(1e-12), fallback)
-        mu[p_idx, k_idx] = mu_o
-        if signed_overlap:
-            ego_state = nominal_states[bi[p_idx], ii[p_idx], k_idx + 1]
-            body = robot_body[bi[p_idx], ii[p_idx]]
-            nbr_world = _object_world(robot_world, obstacle_world, bi[p_idx], j_o, k_idx + 1, n)
-            dist[p_idx, k_idx] = separation_along(mu_o, body, ego_state, nbr_world).clamp_max(0.0)
-        else:
-            dist[p_idx, k_idx] = 0.0
+        _overlap_features(overlap, mu, dist, bi, ii, jj, n, rob_center,
+                          obs_center if m else None, signed_overlap, nominal_states, robot_body,
+                          robot_world, obstacle_world)
     direction[bi, ii, slot] = mu
     distance[bi, ii, slot] = dist
     return GSF(neighbor, direction, distance)
