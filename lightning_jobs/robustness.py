@@ -246,7 +246,12 @@ def check_rows(rows: list[dict], thresholds: dict, episodes: int) -> list[str]:
 
 def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args) -> list[Path]:
     from srl_mpc_tensordict.evaluation.plots import success_vs_level
-    from srl_mpc_tensordict.evaluation.tables import protocol_line, robustness_markdown, write_csv
+    from srl_mpc_tensordict.evaluation.tables import (
+        protocol_line,
+        robustness_markdown,
+        write_csv,
+        write_manifest,
+    )
 
     files = [write_csv(rows, out / "robustness.csv", extra=("perturbation", "level", "wall_s"))]
     md = robustness_markdown(rows, command)
@@ -259,6 +264,9 @@ def write_outputs(rows: list[dict], out: Path, command: str, wall_s: float, args
            f"\n{protocol_line(getattr(args, 'commit', None))}\n")
     (out / "robustness.md").write_text(md)
     files.append(out / "robustness.md")
+    write_manifest(out / "manifest.json", command, getattr(args, "commit", None) or "", vars(args),
+                   wall_s)
+    files.append(out / "manifest.json")
     if rows:
         files.append(success_vs_level(rows, out / "success_vs_level.png"))
         for kind in dict.fromkeys(r["perturbation"] for r in rows):

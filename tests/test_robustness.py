@@ -2,6 +2,7 @@
 cannot rot), the threshold file and check, and the failure exit codes."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -48,6 +49,9 @@ def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path, repo_roo
         assert f"| {kind} |" in md
         assert (out / f"success_vs_{kind}.png").stat().st_size > 0
     assert (out / "success_vs_level.png").stat().st_size > 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["controller"] == "manual_mpc" and manifest["wall_s"] > 0
+    assert manifest["command"].startswith("python lightning_jobs/robustness.py")
 
     import mlflow
 
@@ -58,7 +62,7 @@ def test_script_smoke_sweep_writes_everything_and_check_fails(tmp_path, repo_roo
     assert run.data.params["controller"] == "manual_mpc"
     assert "noise.0.05.success" in run.data.metrics and run.data.metrics["check_failures"] == 1
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id)}
-    assert {"robustness.csv", "robustness.md", "success_vs_level.png"} <= artifacts
+    assert {"robustness.csv", "robustness.md", "success_vs_level.png", "manifest.json"} <= artifacts
 
 
 def test_srl_mpc_without_checkpoint_says_so(tmp_path, repo_root):
