@@ -11,7 +11,12 @@ import dataclasses
 import numbers
 
 from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
+from .modules import baselines
+from .modules.guard import BrakeGuard
+from .modules.mpc import SRLMPCModule
+from .modules.params import ConstantParams, StuckRuleParams
 from .modules.stack import Controller, controller_stack, mpc_stages  # noqa: F401 (public)
+from .policy import load_srl_mpc
 
 # The built-in controllers (``register_controller`` adds more).
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
@@ -102,8 +107,6 @@ def _no_options(name: str, options: dict) -> None:
 
 
 def _fixed_mpc(name, formulation, f_fields, limits, mpc_kw, lam_stage):
-    from .modules.guard import BrakeGuard
-    from .modules.mpc import SRLMPCModule
 
     form = _formulation(formulation, f_fields)
     return controller_stack(name, [lam_stage], SRLMPCModule(form, limits, **mpc_kw),
@@ -118,7 +121,6 @@ def _lambda(name: str, options: dict, defaults: tuple) -> tuple:
 
 @register_controller("manual_mpc", mpc=True)
 def _manual_mpc(formulation, f_fields, limits, mpc_kw, **options):
-    from .modules.params import ConstantParams
 
     w = _lambda("manual_mpc", options, MANUAL_PARAMS)
     _no_options("manual_mpc", options)
@@ -127,7 +129,6 @@ def _manual_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
 @register_controller("rule_mpc", mpc=True)
 def _rule_mpc(formulation, f_fields, limits, mpc_kw, **options):
-    from .modules.params import StuckRuleParams
 
     base = _lambda("rule_mpc", options, RULE_BASE_PARAMS)
     stage = StuckRuleParams(base=base, switched=RULE_SWITCHED_PARAMS, **options)
@@ -136,7 +137,6 @@ def _rule_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
 @register_controller("dist_mpc", mpc=True)
 def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
-    from .modules.params import ConstantParams
 
     w = _lambda("dist_mpc", options, MANUAL_PARAMS)
     _no_options("dist_mpc", options)
@@ -146,7 +146,6 @@ def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
 @register_controller("srl_mpc", mpc=True)
 def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
-    from .policy import load_srl_mpc
 
     _no_options("srl_mpc", options)
     # formulation None = the one stored in the checkpoint (what the policy was trained with).
@@ -155,7 +154,6 @@ def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
 
 def _vo(name: str, cls_name: str):
     def build(limits, **options):
-        from .modules import baselines
 
         # Decentralised (SPEC §9): a VO robot reads the robots within the sensing range only
         # (their centres within it; the MPC's rule, ``geometry/sensing.py``, also counts a

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+from .. import keys as K
 from ..geometry.polygon import to_world
 
 CAUSES = ("success", "collision_between_steps", "collision_at_step", "stuck_by_static",
@@ -78,7 +79,6 @@ def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> li
         td: final observation; episodes: (B,) the episode index of each world (the first
             ``len(episodes)`` worlds are read).
     """
-    from .. import keys as K
 
     state = td.get(K.STATE).double()
     foot = td.get(K.FOOTPRINT).double()

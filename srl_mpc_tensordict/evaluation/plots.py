@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .tables import PAPER_ROBUST
+
 
 def _plt():
     import matplotlib
@@ -61,7 +63,6 @@ def success_vs_n(rows: list[dict], path: str | Path) -> Path:
 
 def success_vs_level(rows: list[dict], path: str | Path) -> Path:
     """Robustness: success vs level, one panel per perturbation, the paper's srl_mpc (dashed)."""
-    from .tables import PAPER_ROBUST
 
     plt = _plt()
     kinds = list(dict.fromkeys(r["perturbation"] for r in rows))

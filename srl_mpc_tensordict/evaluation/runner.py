@@ -12,6 +12,11 @@ from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
 from ..config import check_int
+from ..controllers import make_controller
+from ..envs import make_env
+from ..modules.guard import BrakeGuard
+from ..perturbations import make_perturbation
+from ..render import frame_from_td
 from .diagnostics import CAUSES, episode_cause
 
 COLUMNS = ("controller", "scenario", "robots", "episodes", "seed", "success", "collision", "timeout",
@@ -63,7 +68,6 @@ def summarize(records: list[dict], controller: str, scenario: str, robots: int, 
 def check_guard_matches_env(controller, env) -> None:
     """Raise if a ``BrakeGuard`` in ``controller`` predicts with other limits or another arrival
     radius than ``env`` applies (its no-contact argument rests on predicting the env exactly)."""
-    from ..modules.guard import BrakeGuard
 
     for m in controller.modules() if hasattr(controller, "modules") else []:
         if not isinstance(m, BrakeGuard):
@@ -110,7 +114,6 @@ def run_episodes(controller, env, episodes: list[int], record: set[int] = frozen
         (records, frames, ctrl_ms): per-episode dicts, recorded frames, per-step controller time
         per robot [ms].
     """
-    from ..render import frame_from_td
 
     base = env.base_env if hasattr(env, "base_env") else env
     b, n = base.batch_size[0], base.n_robots
@@ -192,8 +195,6 @@ def evaluate(
             commands lead to (:class:`~srl_mpc_tensordict.perturbations.DelayCompensatedMPC`).
         **controller_overrides: passed to ``make_controller``.
     """
-    from ..controllers import make_controller
-    from ..envs import make_env
 
     episodes = check_int("evaluate", "episodes", episodes, 1)
     n_robots = check_int("evaluate", "n_robots", n_robots, 1)
@@ -215,7 +216,6 @@ def evaluate(
     kwargs = {**env_kw, **kwargs}
     transforms = []
     if perturbation is not None:
-        from ..perturbations import make_perturbation
 
         controller, transforms = make_perturbation(perturbation, level, controller, seed=seed,
                                                    compensate=compensate_delay)

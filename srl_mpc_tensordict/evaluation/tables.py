@@ -5,6 +5,10 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+from ..config import SENSING_RANGE_M
+from ..envs.scenarios import WorldConfig
+from ..seeds import family_of
+from .diagnostics import CAUSES
 from .runner import COLUMNS
 
 PAPER = {  # (controller, N) -> (success, collision, timeout) %, paper Tables baseline/ablation
@@ -76,8 +80,6 @@ def current_commit() -> str:
 def protocol_line(commit: str | None = None) -> str:
     """The evaluation protocol every table states (SPEC §9): collision check, sensing range,
     and the commit of the code that ran (``commit``; default: the current one)."""
-    from ..config import SENSING_RANGE_M
-    from ..envs.scenarios import WorldConfig
 
     w = WorldConfig()
     commit = commit or current_commit()
@@ -99,7 +101,6 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
     if command:
         lines += ["Command:", "", f"    {command}", ""]
     eps = sorted({r["episodes"] for r in rows})
-    from ..seeds import family_of
 
     seed = rows[0]["seed"]
     lines += [f"Success / collision / timeout % ({', '.join(map(str, eps))} episodes per cell, "
@@ -127,7 +128,6 @@ def results_markdown(rows: list[dict], title: str = "Results", command: str | No
                     f"{r['path_std']:.2f} | {r.get('ctrl_ms_mean', float('nan')):.3f} |")
     caused = [r for r in rows if "cause_stuck_in_open" in r]
     if caused:
-        from .diagnostics import CAUSES
 
         names = [c for c in CAUSES if c != "success"]
         lines += ["", "Failures by cause (% of episodes; `srl_mpc_tensordict/evaluation/"

@@ -13,6 +13,7 @@ from __future__ import annotations
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from ..config import Formulation, ParamSpace, RobotLimits
+from ..perception.transforms import Perception
 from .latency import LatencyAdaptiveMPC
 
 
@@ -36,7 +37,6 @@ class Controller(TensorDictSequential):
         see :class:`~srl_mpc_tensordict.perception.transforms.Perception`."""
         from torchrl.envs import Compose
 
-        from ..perception.transforms import Perception
 
         return Compose(Perception(self.formulation, self.limits, self.params, extent_m=extent_m,
                                   pad_vertices=pad_vertices))

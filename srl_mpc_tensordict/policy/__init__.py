@@ -25,6 +25,10 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RobotLimits
+from ..modules.guard import BrakeGuard
+from ..modules.mpc import DEFAULT_ROLLOUT_SOLVER, DEFAULT_SOLVER, SRLMPCModule
+from ..modules.params import ParameterUpdate
+from ..modules.stack import controller_stack
 from .networks import ActorHead, CriticHead, GSFEncoder
 
 FEATURE = (K.AGENTS, "feature")  # (*batch, 36) shared encoder output
@@ -86,9 +90,6 @@ def make_srl_mpc_policy(
     ``("agents","mpc_params")``; the MPC writes ``("agents","action")``. ``solver`` /
     ``solver_args`` / ``rollout_solver`` go to :class:`SRLMPCModule` (None = its defaults).
     """
-    from ..modules.guard import BrakeGuard
-    from ..modules.mpc import DEFAULT_ROLLOUT_SOLVER, DEFAULT_SOLVER, SRLMPCModule
-    from ..modules.params import ParameterUpdate
 
     params = params or ParamSpace()
     networks = networks or PolicyNetworks()
@@ -131,8 +132,6 @@ class DeterministicActor(TensorDictModuleBase):
 def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: ParamSpace):
     """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC
     (→ its guard), carrying the formulation and the λ space (initial λ) its envs must use."""
-    from ..modules.params import ParameterUpdate
-    from ..modules.stack import controller_stack
 
     if policy.mpc.formulation != formulation:
         raise ValueError("deployed_controller: the policy's MPC was built with another "

@@ -8,18 +8,19 @@ import numpy as np
 import torch
 
 from .. import keys as K
+from ..envs import make_env
+from ..evaluation import evaluate
+from ..policy import deployed_controller
 
 
 def deploy_controller(module):
     """The current policy as an ``srl_mpc`` controller (deterministic actor) sharing its weights."""
-    from ..policy import deployed_controller
 
     return deployed_controller(module.policy, module.formulation, module.param_space)
 
 
 def validate(module, record: bool = False):
     """Evaluate the current policy on ``val_episodes`` worlds of its own seed family."""
-    from ..evaluation import evaluate
 
     cfg = module.cfg
     was_training = module.networks.training
@@ -45,7 +46,6 @@ HEAD_ON_PAIR = [
 def reactive_pair_trace(controller, steps: int = 120) -> dict:
     """Roll a head-on pair and record λ and the nearest distance per step (paper fig.
     app_reactive_pair_parameters). Returns arrays (steps, 2) keyed w_p, w_u, d_safe, nearest."""
-    from ..envs import make_env
 
     env = make_env("custom", robots=HEAD_ON_PAIR, **controller.env_kwargs())
     td = env.reset()

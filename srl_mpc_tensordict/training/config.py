@@ -12,6 +12,9 @@ import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from ..config import Formulation, ParamSpace, RewardConfig
+from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
+
 
 @dataclass
 class TrainConfig:
@@ -146,7 +149,6 @@ class TrainConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
-        from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
 
         if self.seed in HELD_OUT:
             raise ValueError(f"TrainConfig: seed={self.seed} is a held-out family (validation "
@@ -179,7 +181,6 @@ class TrainConfig:
 
     def param_space(self):
         """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
-        from ..config import ParamSpace
 
         names = ("w_p", "w_u", "d_safe")
         frozen = [x.strip() for x in self.lambda_frozen.split(",") if x.strip()]
@@ -195,14 +196,12 @@ class TrainConfig:
 
     def formulation_preset(self):
         """The training env's :class:`~srl_mpc_tensordict.config.Formulation`."""
-        from ..config import Formulation
 
         extra = {k: bool(getattr(self, k)) for k in ("detour", "guard")
                  if getattr(self, k) is not None}
         return Formulation.preset(self.formulation, **extra)
 
     def reward_config(self):
-        from ..config import RewardConfig
 
         return RewardConfig(progress=self.reward_progress, barrier=self.reward_barrier,
                             timeout=self.reward_timeout, stall=self.reward_stall,

@@ -28,8 +28,11 @@ from torchrl.objectives.value import GAE
 
 from .. import keys as K
 from ..config import Formulation, RobotLimits
-from ..policy import LOG_PROB, VALUE, PolicyNetworks, make_srl_mpc_policy
+from ..envs import make_env
+from ..policy import LOG_PROB, VALUE, PolicyNetworks, make_srl_mpc_policy, read_policy_checkpoint
 from .config import TrainConfig
+from .stopping import shield_worker
+from .weight_sync import ReportingWeightSyncScheme, WeightSyncError
 
 EPISODE_RETURN = (K.AGENTS, "episode_return")  # (*batch, 1) running per-robot return
 ADVANTAGE = (K.AGENTS, "advantage")
@@ -42,8 +45,6 @@ def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int):
     running return; λ space and reward from ``cfg``."""
     from torchrl.envs import RewardSum
 
-    from ..envs import make_env
-    from .stopping import shield_worker
 
     shield_worker()  # in a collector worker: the main process handles SIGTERM / SIGINT
     return make_env(cfg.scenario, n_robots=cfg.n_robots, num_envs=cfg.num_envs, seed=seed,
@@ -170,7 +171,6 @@ class CollectorDataset(IterableDataset):
         worker fails to apply the weights or does not answer; either marks the collector as
         stalled, so the next batch comes from a new one. (TorchRL's own scheme waits forever
         and catches the watchdog's exception, so there a fired timer alone tells.)"""
-        from .weight_sync import WeightSyncError
 
         what = "sending the new weights to the collector"
         seconds = min(self.stall_s, self.weights_s)
@@ -293,7 +293,6 @@ class PPOModule(pl.LightningModule):
         self.param_space = cfg.param_space()
         self.networks = PolicyNetworks(init_log_scale=cfg.init_log_scale)
         if cfg.init_from:
-            from ..policy import read_policy_checkpoint
 
             self.networks.load_state_dict(read_policy_checkpoint(cfg.init_from)["state_dict"])
         self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
@@ -348,7 +347,6 @@ class PPOModule(pl.LightningModule):
         kw["frames_per_batch"] = cfg.steps_per_batch * cfg.num_envs * cfg.workers
         if cfg.collector == "ray":
             return make_ray_collector(make, self.policy.pipeline, cfg, **kw)
-        from .weight_sync import ReportingWeightSyncScheme
 
         # A worker that fails to take new weights is reported (and the collector replaced), not
         # waited for forever (``training/weight_sync.py``).

@@ -30,7 +30,8 @@ import torch
 from torch import nn
 from torchrl.objectives import LossModule
 
-from .heading import HolonomicBaseline
+from ...geometry.sensing import sensed_robots
+from .heading import HolonomicBaseline, circumradius
 
 SELF_DIM = 6  # (d_g, v_pref, θ', r, vx', vy') of the rotated row
 ROW_DIM = 13  # the rotated joint row: self (6) + neighbour (7)
@@ -205,8 +206,6 @@ def scene_states(scene, sensing_range_m: float | None, max_neighbors: int | None
     """
     import numpy as np
 
-    from ...geometry.sensing import sensed_robots
-    from .heading import circumradius
 
     pos = torch.from_numpy(scene.pos)
     n_env, n = pos.shape[:2]
