@@ -8,6 +8,7 @@ builds the env (nominal, reference, GSFs) with the same choices.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import numbers
 
 from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
@@ -69,36 +70,105 @@ def make_controller(name: str, formulation: str | Formulation | None = None, **o
     if name not in _BUILDERS:
         raise ValueError(f"controller={name!r} is unknown; allowed: {list(_BUILDERS)}")
     limits = overrides.pop("limits", None) or RobotLimits()
-    build, is_mpc = _BUILDERS[name]
+    build, is_mpc, _ = _BUILDERS[name]
     if not is_mpc:
         if formulation not in (None, "default"):
             raise ValueError(f"controller={name!r} has no MPC formulation; got {formulation!r}")
-        return build(limits, **overrides)
+        return build(limits, **_checked_options(name, overrides))
     names = {f.name for f in dataclasses.fields(Formulation)}
     f_fields = {k: overrides.pop(k) for k in list(overrides) if k in names}
     mpc_kw = {k: overrides.pop(k) for k in ("solver", "solver_args", "rollout_solver")
               if k in overrides}
-    return build(formulation, f_fields, limits, mpc_kw, **overrides)
+    return build(formulation, f_fields, limits, mpc_kw, **_checked_options(name, overrides))
 
 
-def register_controller(name: str, mpc: bool):
+@dataclasses.dataclass(frozen=True)
+class FixedMPCConfig:
+    """``manual_mpc`` / ``dist_mpc``: the fixed λ (paper Table evaluation_parameters)."""
+
+    w_p: float = MANUAL_PARAMS[0]
+    w_u: float = MANUAL_PARAMS[1]
+    d_safe: float = MANUAL_PARAMS[2]
+
+
+@dataclasses.dataclass(frozen=True)
+class RuleMPCConfig:
+    """``rule_mpc``: its base λ, and the stuck rule's options (``modules.params.StuckRuleParams``)."""
+
+    w_p: float = RULE_BASE_PARAMS[0]
+    w_u: float = RULE_BASE_PARAMS[1]
+    d_safe: float = RULE_BASE_PARAMS[2]
+    patience: int = 10
+    hold: int = 10
+    speed_threshold_mps: float = 0.05
+    jump_m: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SRLMPCConfig:
+    """``srl_mpc``: the policy file (None = the shipped one)."""
+
+    checkpoint: str | None = None
+
+
+def _vo_config(name: str, cls) -> type:
+    """The config type of a VO baseline: the keyword options of its constructor and of
+    ``HolonomicBaseline``'s (their defaults; ``neighbor_dist_m`` = the sensing range)."""
+    HolonomicBaseline = baselines.heading.HolonomicBaseline
+    fields, seen = [], set()
+    for init in (cls.__init__, HolonomicBaseline.__init__):
+        for p in inspect.signature(init).parameters.values():
+            if p.kind is p.KEYWORD_ONLY and p.name not in seen:
+                default = SENSING_RANGE_M if p.name == "neighbor_dist_m" else p.default
+                fields.append((p.name, object, dataclasses.field(default=default)))
+                seen.add(p.name)
+    return dataclasses.make_dataclass(f"{cls.__name__}Config", fields, frozen=True)
+
+
+def controller_config(name: str) -> type:
+    """The config type of controller ``name``: a frozen dataclass of its options with their
+    defaults (the MPC controllers also take ``formulation``, any ``Formulation`` field and the
+    solver options, which have their own types). ``configs/controllers/<name>.yaml`` holds the
+    same defaults."""
+    if name not in _BUILDERS:
+        raise ValueError(f"controller={name!r} is unknown; allowed: {list(_BUILDERS)}")
+    return _BUILDERS[name][2]
+
+
+def _checked_options(name: str, options: dict) -> dict:
+    """``options`` validated against the config type of ``name`` (a clear error naming the
+    unknown ones and the allowed ones)."""
+    _, is_mpc, cfg = _BUILDERS[name]
+    allowed = [f.name for f in dataclasses.fields(cfg)]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        more = ", plus 'formulation', any Formulation field and the solver options" if is_mpc else ""
+        raise ValueError(f"make_controller({name!r}): unknown options {unknown}; allowed: "
+                         f"{allowed}{more}")
+    return options
+
+
+def register_controller(name: str, mpc: bool, config: type | None = None):
     """Register a controller builder under ``name`` (a decorator), for :func:`make_controller`.
 
     An MPC builder is called as ``build(formulation, formulation_fields, limits, mpc_kw,
     **options)``; ``formulation`` is the preset name, a ``Formulation`` or None,
     ``formulation_fields`` the ``Formulation`` fields given, ``mpc_kw`` the solver options. Any
     other builder is called as ``build(limits, **options)``. Both return a :class:`Controller`.
+    ``config``: the dataclass of the builder's options (:func:`controller_config`); None = an
+    empty one (every option is then refused).
     """
     def deco(fn):
         if name in _BUILDERS:
             raise ValueError(f"register_controller: {name!r} is registered already")
-        _BUILDERS[name] = (fn, mpc)
+        cfg = config or dataclasses.make_dataclass(f"{name}_config", [], frozen=True)
+        _BUILDERS[name] = (fn, mpc, cfg)
         return fn
 
     return deco
 
 
-_BUILDERS: dict[str, tuple] = {}
+_BUILDERS: dict[str, tuple] = {}  # name -> (builder, is_mpc, config type)
 
 
 def _no_options(name: str, options: dict) -> None:
@@ -119,7 +189,7 @@ def _lambda(name: str, options: dict, defaults: tuple) -> tuple:
     return tuple(lam.get(k, v) for k, v in zip(("w_p", "w_u", "d_safe"), defaults))
 
 
-@register_controller("manual_mpc", mpc=True)
+@register_controller("manual_mpc", mpc=True, config=FixedMPCConfig)
 def _manual_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
     w = _lambda("manual_mpc", options, MANUAL_PARAMS)
@@ -127,7 +197,7 @@ def _manual_mpc(formulation, f_fields, limits, mpc_kw, **options):
     return _fixed_mpc("manual_mpc", formulation, f_fields, limits, mpc_kw, ConstantParams(*w))
 
 
-@register_controller("rule_mpc", mpc=True)
+@register_controller("rule_mpc", mpc=True, config=RuleMPCConfig)
 def _rule_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
     base = _lambda("rule_mpc", options, RULE_BASE_PARAMS)
@@ -135,7 +205,7 @@ def _rule_mpc(formulation, f_fields, limits, mpc_kw, **options):
     return _fixed_mpc("rule_mpc", formulation, f_fields, limits, mpc_kw, stage)
 
 
-@register_controller("dist_mpc", mpc=True)
+@register_controller("dist_mpc", mpc=True, config=FixedMPCConfig)
 def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
     w = _lambda("dist_mpc", options, MANUAL_PARAMS)
@@ -144,7 +214,7 @@ def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
     return _fixed_mpc("dist_mpc", formulation, f_fields, limits, mpc_kw, ConstantParams(*w))
 
 
-@register_controller("srl_mpc", mpc=True)
+@register_controller("srl_mpc", mpc=True, config=SRLMPCConfig)
 def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
 
     _no_options("srl_mpc", options)
@@ -154,7 +224,6 @@ def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
 
 def _vo(name: str, cls_name: str):
     def build(limits, **options):
-
         # Decentralised (SPEC §9): a VO robot reads the robots within the sensing range only
         # (their centres within it; the MPC's rule, ``geometry/sensing.py``, also counts a
         # robot whose footprint reaches into it, so the VO robots never see more).
@@ -162,7 +231,7 @@ def _vo(name: str, cls_name: str):
         return Controller(name, getattr(baselines, cls_name)(limits, **options),
                           formulation=Formulation(), limits=limits)
 
-    register_controller(name, mpc=False)(build)
+    register_controller(name, mpc=False, config=_vo_config(name, getattr(baselines, cls_name)))(build)
 
 
 _vo("orca", "OrcaController")

@@ -8,6 +8,7 @@ from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.controllers import (
     CONTROLLERS,
     Controller,
+    controller_config,
     controller_from_file,
     make_controller,
     register_controller,
@@ -22,10 +23,27 @@ def _actions(ctrl):
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
-def test_each_controller_file_holds_its_defaults(name, repo_root):
-    from_file = controller_from_file(repo_root / "configs" / "controllers" / f"{name}.yaml")
+def test_each_controller_file_holds_its_config_types_defaults(name, repo_root):
+    import dataclasses
+
+    import yaml
+
+    path = repo_root / "configs" / "controllers" / f"{name}.yaml"
+    data = yaml.safe_load(path.read_text())
+    defaults = {f.name: f.default for f in dataclasses.fields(controller_config(name))}
+    assert {k: v for k, v in data.items() if k not in ("controller", "formulation")} == defaults
+    from_file = controller_from_file(path)
     assert from_file.name == name
     assert torch.equal(_actions(from_file), _actions(make_controller(name)))
+
+
+def test_unknown_options_name_the_allowed_ones():
+    with pytest.raises(ValueError, match=r"make_controller\('orca'\): unknown options \['foo'\]; "
+                                         r"allowed: \['radius_margin_m'"):
+        make_controller("orca", foo=1)
+    with pytest.raises(ValueError, match=r"allowed: \['w_p', 'w_u', 'd_safe'\], plus 'formulation'"):
+        make_controller("manual_mpc", foo=1)
+    assert controller_config("rule_mpc")().d_safe == 0.3
 
 
 def test_file_options_change_the_controller_and_overrides_win(tmp_path, repo_root):

@@ -1,3 +1,22 @@
 # avocado: AVOCADO (adaptive ORCA), circumscribed discs.
 controller: avocado
+radius_margin_m: 0.1
+a: 0.3
+c: 0.7
+d: 2.0
+kappa: 14.15
+epsilon: 3.22
+delta: 0.57
+b: 0.0
+noise: 0.0001
+seed: 0
+evidence_gate: false
 neighbor_dist_m: 3.0
+max_neighbors: null
+time_horizon_s: 0.5
+max_speed_mps: null
+pref_speed_mps: 1.0
+slow_radius_m: 1.0
+min_speed_mps: 0.05
+turn_time_s: 0.2
+reset_jump_m: 1.0
