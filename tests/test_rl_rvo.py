@@ -127,3 +127,38 @@ def test_most_urgent_keeps_the_reference_order_and_pads():
     kept, m = rl_rvo.most_urgent(out["features"][:, :2], mask[:, :2], keep=5)
     assert kept.shape == (6, 5, 8) and m.sum(-1).tolist() == [2] * 6
     assert (kept[:, 2:] == 0).all()
+
+
+def test_encoder_batched_and_packed_equals_one_robot_at_a_time():
+    """The packed batch against a direct per-robot GRU run over its valid neighbours only
+    (any padding beyond them must not change the encoding)."""
+    from srl_mpc_tensordict.modules.baselines.rl_rvo import RVOActorCritic, RVOEncoder
+
+    torch.manual_seed(0)
+    enc = RVOEncoder(hidden=16).double()
+    own = torch.randn(2, 3, 6, dtype=torch.float64)
+    feats = torch.randn(2, 3, 5, 8, dtype=torch.float64)
+    counts = torch.tensor([[5, 2, 0], [1, 3, 4]])
+    mask = torch.arange(5) < counts[..., None]
+    out = enc(own, torch.where(mask[..., None], feats, torch.full_like(feats, 7.0)), mask)
+    for b in range(2):
+        for i in range(3):
+            c = int(counts[b, i])
+            seq = feats[b, i, :c] if c else torch.zeros(1, 8, dtype=torch.float64)
+            _, h = enc.gru(seq[None])  # the reference: one zero row for no neighbour
+            summary = h.sum(0)[0]
+            expected = enc.norm(torch.cat([own[b, i], summary]))
+            assert torch.allclose(out[b, i], expected, atol=1e-12)
+    net = RVOActorCritic(hidden=16).double()
+    mean, std, value = net(own, feats, mask)
+    assert mean.shape == (2, 3, 2) and value.shape == (2, 3, 1)
+    assert (mean.abs() <= 1).all() and torch.allclose(std, torch.full_like(std, math.exp(-1.0)))
+
+
+def test_omni_command_is_the_references_increment_rule():
+    from srl_mpc_tensordict.modules.baselines.rl_rvo import omni_command
+
+    v = torch.tensor([[0.2, 0.0], [1.2, -1.4]])
+    a = torch.tensor([[1.0, 0.4], [1.0, -1.0]])
+    assert torch.allclose(omni_command(v, a), torch.tensor([[0.7, 0.2], [1.5, -1.5]]))
+    assert torch.allclose(omni_command(v, a, training=False), torch.tensor([[1.2, 0.4], [1.5, -1.5]]))

@@ -130,3 +130,72 @@ def most_urgent(features: torch.Tensor, mask: torch.Tensor, keep: int = 5
     out = torch.gather(features, -2, order[..., None].expand(*order.shape, 8))
     m = torch.gather(mask, -1, order)
     return torch.where(m[..., None], out, torch.zeros_like(out)), m
+
+
+# ---------------------------------------------------------------------------------- network
+class RVOEncoder(torch.nn.Module):
+    """The reference's shared encoder (``rl_rvo_nav`` ``policy/policy_rnn_ac.py``): a
+    bidirectional GRU over the (most urgent first) neighbour features, the final hidden
+    states of both directions summed, concatenated with the robot's own 6-vector, LayerNorm.
+
+    The reference feeds each robot's neighbours as one sequence of their true length; here the
+    batch is padded to ``keep`` and packed (``pack_padded_sequence``), so a robot's encoding
+    does not depend on the padding. A robot with no neighbour reads one all-zero neighbour, as
+    in the reference (``ir_gym.observation``: ``exter_obs = zeros(8)``).
+
+    Shapes: own (..., 6), features (..., K, 8), mask (..., K) bool, valid entries first (as
+    :func:`most_urgent` returns them) → (..., 6 + hidden).
+    """
+
+    def __init__(self, hidden: int = 256, own: int = 6):
+        super().__init__()
+        self.hidden, self.own = hidden, own
+        self.gru = torch.nn.GRU(FEATURES, hidden, batch_first=True, bidirectional=True)
+        self.norm = torch.nn.LayerNorm(own + hidden)
+
+    def forward(self, own: torch.Tensor, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        from torch.nn.utils.rnn import pack_padded_sequence
+
+        batch = own.shape[:-1]
+        k = features.shape[-2]
+        x = features.reshape(-1, k, FEATURES).to(own.dtype)
+        valid = mask.reshape(-1, k)
+        x = torch.where(valid[..., None], x, torch.zeros_like(x))  # no neighbour: one zero row
+        lengths = valid.sum(-1).clamp_min(1)
+        packed = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        _, h = self.gru(packed)  # (2, R, hidden): forward and backward final states
+        out = torch.cat([own.reshape(-1, self.own), h.sum(0)], -1)
+        return self.norm(out).reshape(*batch, self.own + self.hidden)
+
+
+class RVOActorCritic(torch.nn.Module):
+    """Actor 262→256→256→2 (tanh mean, state-independent log-std, init −1) and critic
+    262→256→256→1 on one shared :class:`RVOEncoder` (the reference's sizes; ReLU as there).
+
+    ``forward(own, features, mask)`` → (mean (..., 2) in [−1, 1], std (..., 2), value (..., 1)).
+    """
+
+    def __init__(self, hidden: int = 256, own: int = 6, log_std: float = -1.0):
+        super().__init__()
+        self.encoder = RVOEncoder(hidden, own)
+        width = own + hidden
+        mlp = lambda out: torch.nn.Sequential(torch.nn.Linear(width, 256), torch.nn.ReLU(),
+                                              torch.nn.Linear(256, 256), torch.nn.ReLU(),
+                                              torch.nn.Linear(256, out))
+        self.actor, self.critic = mlp(2), mlp(1)
+        self.log_std = torch.nn.Parameter(torch.full((2,), float(log_std)))
+
+    def forward(self, own, features, mask):
+        z = self.encoder(own, features, mask)
+        mean = torch.tanh(self.actor(z))
+        return mean, self.log_std.exp().expand_as(mean), self.critic(z)
+
+
+def omni_command(velocity: torch.Tensor, increment: torch.Tensor, training: bool = True,
+                 acceleration: float = 0.5, v_max_mps: float = 1.5) -> torch.Tensor:
+    """The reference's action (``multi_ppo.training_loop``): the omni command
+    v + ``acceleration``·a while training (``ir_gym``'s ``acceler`` 0.5), v + a at test (SPEC
+    §11), each component clipped at ±``v_max_mps`` (its ``vxmax`` / ``vymax`` 1.5 m/s). The
+    reference also rounds to 0.01; we do not. velocity, increment: (..., 2) [m/s]."""
+    cmd = velocity + (acceleration if training else 1.0) * increment
+    return cmd.clamp(-v_max_mps, v_max_mps)
