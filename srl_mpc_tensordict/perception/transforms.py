@@ -76,6 +76,7 @@ class Perception(Transform):
         self.pad_vertices = int(pad_vertices)
         self.perceiver: Perceiver | None = None
         self._start: torch.Tensor | None = None
+        self._obstacle_cache = None  # (vertices, shapely polygons) of the last obstacle parts
 
     # ------------------------------------------------------------------ reading the raw keys
     def _raw(self, td: TensorDictBase, key, what: str) -> torch.Tensor:
@@ -119,7 +120,12 @@ class Perception(Transform):
         geoms = None
         if obstacles is not None and obstacles.shape[1]:
             obstacles = obstacles.to(_F64)
-            geoms = polygons_from_vertices(obstacles.numpy())
+            # Obstacle parts do not move: their polygons are built again only when they change.
+            cached = self._obstacle_cache
+            if cached is None or not torch.equal(cached[0], obstacles):
+                self._obstacle_cache = cached = (obstacles.clone(),
+                                                 polygons_from_vertices(obstacles.numpy()))
+            geoms = cached[1]
         else:
             obstacles = None
         return Scene(state, vel, goal, start, foot, arrived, collided, obstacles, geoms)
