@@ -12,7 +12,7 @@ count B, the job runs ``--episodes`` × ``--steps`` control cycles of ``random_p
 
 * ``ctrl``: the controller call (MPC: QP data + solve; policy forward for
   ``srl_mpc``; the velocity-obstacle planners for the baselines);
-* ``obs``: the env's observation (``PolygonCrowdEnv._observe``: nominal trajectories, GSFs and the
+* ``obs``: the perception transform (``Perception``: nominal trajectories, GSFs and the
   reference, i.e. what the MPC needs besides the solve); ``gsf``: the GSF part of it alone
   (``compute_gsf``);
 * ``step``: the whole ``env.step`` (physics, contact checks, reward and ``obs``).
@@ -127,18 +127,19 @@ class _Timer:
 
 @contextlib.contextmanager
 def _timed_env(env):
-    """Wrap the env's ``_observe`` and the ``compute_gsf`` it calls with timers."""
+    """Wrap the env's perception transform and the ``compute_gsf`` it calls with timers."""
     from srl_mpc_tensordict.perception import perceiver  # the module that calls compute_gsf
+    from srl_mpc_tensordict.perception.transforms import find_perception
 
-    base = env.base_env
-    obs, gsf = _Timer(base._observe), _Timer(perceiver.compute_gsf)
-    base._observe = obs
+    perception = find_perception(env)
+    obs, gsf = _Timer(perception._write), _Timer(perceiver.compute_gsf)
+    perception._write = obs
     perceiver.compute_gsf = gsf
     try:
         yield obs, gsf
     finally:
         perceiver.compute_gsf = gsf.fn
-        del base._observe
+        del perception._write
 
 
 def make_profiled_controller(name: str, solver: str | None, formulation: str):

@@ -50,6 +50,16 @@ SENSING_RANGE_M = 3.0
 LATENCY_MAX_STEPS = 3
 
 
+_DEFAULT = object()
+
+
+def _option(default, stages: tuple[str, ...], literal=_DEFAULT):
+    """A ``Formulation`` field: its default, the stages that read it and its literal reading
+    (SPEC §4; the default where not given)."""
+    return field(default=default, metadata={"stages": stages,
+                                            "literal": default if literal is _DEFAULT else literal})
+
+
 @dataclass(frozen=True)
 class Formulation:
     """HOCBF-MPC formulation: the paper's numbers plus every choice it leaves open.
@@ -140,41 +150,41 @@ class Formulation:
             every robot of the world (not a decentralised setting).
     """
 
-    horizon: int = 5
-    n_neighbors: int = 5
-    reference: str = "goal"
-    ref_taper_m: float = 1.0
-    avoid_turn_rad: float = 0.3
-    avoid_turn_range_m: float = 1.0
-    avoid_turn_static: bool = True
-    ref_align_speed: bool = False
-    ref_align_free_rad: float = 0.0
-    ref_turn_cap: bool = False
-    nominal: str = "last_control"
-    signed_overlap: bool = False
-    detour: bool = True
-    detour_margin_m: float = 0.1
-    detour_lookahead_m: float = 3.0
-    detour_replan_m: float = 0.1
-    detour_goal_shift_m: float = 0.0
-    n_cbf: int = 3
-    hocbf_horizon: int = 3
-    gamma: float = 0.9
-    rho_obs: float = 1000.0
-    w_theta: float = 0.01
-    penalty: str = "hocbf"
-    omega_weight_scale: float = 0.0
-    increment_limits: bool = True
-    lin_speed_floor_mps: float = 0.0
-    static_d_safe_m: float | None = 0.15
-    static_d_safe_range_m: float | None = 1.0
-    guard: bool = True
-    guard_margin_m: float = 0.005
-    guard_neighbor_model: str = "increments"
-    latency_max_steps: int = LATENCY_MAX_STEPS
-    guard_noise_k: float = 0.0
-    guard_noise_filter: float = 1.0
-    sensing_range_m: float | None = SENSING_RANGE_M
+    horizon: int = _option(5, ("perception", "reference", "qp"))
+    n_neighbors: int = _option(5, ("perception", "qp"))
+    reference: str = _option("goal", ("reference",), literal="path")
+    ref_taper_m: float = _option(1.0, ("reference",), literal=0.0)
+    avoid_turn_rad: float = _option(0.3, ("reference",), literal=0.0)
+    avoid_turn_range_m: float = _option(1.0, ("reference",))
+    avoid_turn_static: bool = _option(True, ("reference",), literal=False)
+    ref_align_speed: bool = _option(False, ("reference",))
+    ref_align_free_rad: float = _option(0.0, ("reference",))
+    ref_turn_cap: bool = _option(False, ("reference",))
+    nominal: str = _option("last_control", ("perception",))
+    signed_overlap: bool = _option(False, ("perception",))
+    detour: bool = _option(True, ("detour",), literal=False)
+    detour_margin_m: float = _option(0.1, ("detour",))
+    detour_lookahead_m: float = _option(3.0, ("detour",))
+    detour_replan_m: float = _option(0.1, ("detour",), literal=0.0)
+    detour_goal_shift_m: float = _option(0.0, ("detour",))
+    n_cbf: int = _option(3, ("qp",))
+    hocbf_horizon: int = _option(3, ("qp",))
+    gamma: float = _option(0.9, ("qp",))
+    rho_obs: float = _option(1000.0, ("qp",), literal=100.0)
+    w_theta: float = _option(0.01, ("qp",))
+    penalty: str = _option("hocbf", ("qp",))
+    omega_weight_scale: float = _option(0.0, ("qp",), literal=1.0)
+    increment_limits: bool = _option(True, ("qp",))
+    lin_speed_floor_mps: float = _option(0.0, ("qp",))
+    static_d_safe_m: float | None = _option(0.15, ("qp",), literal=None)
+    static_d_safe_range_m: float | None = _option(1.0, ("perception", "qp"))
+    guard: bool = _option(True, ("guard",), literal=False)
+    guard_margin_m: float = _option(0.005, ("guard",))
+    guard_neighbor_model: str = _option("increments", ("guard",))
+    latency_max_steps: int = _option(LATENCY_MAX_STEPS, ("guard",))
+    guard_noise_k: float = _option(0.0, ("guard",))
+    guard_noise_filter: float = _option(1.0, ("guard",))
+    sensing_range_m: float | None = _option(SENSING_RANGE_M, ("perception", "detour", "guard"))
 
     def __post_init__(self):
         check_field_types("Formulation", self)
@@ -222,45 +232,9 @@ class Formulation:
     @classmethod
     def literal(cls, **overrides) -> Formulation:
         """The literal reading of SPEC §4 / the paper (ρ_obs 100, path reference, ω charged by w_u)."""
-        # Every field is pinned here, so that changing a default never changes the literal reading.
-        base = {
-            "horizon": 5,
-            "n_neighbors": 5,
-            "n_cbf": 3,
-            "hocbf_horizon": 3,
-            "gamma": 0.9,
-            "w_theta": 0.01,
-            "penalty": "hocbf",
-            "avoid_turn_range_m": 1.0,
-            "reference": "path",
-            "ref_taper_m": 0.0,
-            "avoid_turn_rad": 0.0,
-            "avoid_turn_static": False,
-            "ref_align_speed": False,
-            "ref_align_free_rad": 0.0,
-            "ref_turn_cap": False,
-            "nominal": "last_control",
-            "signed_overlap": False,
-            "detour": False,
-            "detour_margin_m": 0.1,
-            "detour_lookahead_m": 3.0,
-            "detour_replan_m": 0.0,
-            "detour_goal_shift_m": 0.0,
-            "rho_obs": 100.0,
-            "omega_weight_scale": 1.0,
-            "increment_limits": True,
-            "lin_speed_floor_mps": 0.0,
-            "static_d_safe_m": None,
-            "static_d_safe_range_m": 1.0,
-            "guard": False,
-            "guard_margin_m": 0.005,
-            "guard_neighbor_model": "increments",
-            # a no-op without latency (bit-identical rollouts), so the literal reading has it too
-            "latency_max_steps": LATENCY_MAX_STEPS,
-            "guard_noise_k": 0.0,
-            "guard_noise_filter": 1.0,
-            "sensing_range_m": SENSING_RANGE_M,
-        }
+        # Each field's literal value is pinned in its metadata (``_option(..., literal=...)``), so
+        # changing a default never changes the literal reading.
+        base = {f.name: f.metadata["literal"] for f in dataclasses.fields(cls)}
         base.update(overrides)
         return cls(**base)
 
@@ -275,6 +249,39 @@ class Formulation:
 
     def replace(self, **changes) -> Formulation:
         return dataclasses.replace(self, **changes)
+
+    def stage(self, name: str):
+        """The options of one stage, a frozen value type holding only that stage's fields:
+        ``"perception"`` (:class:`PerceptionOptions`), ``"reference"``, ``"detour"``, ``"qp"`` or
+        ``"guard"`` (see :data:`STAGE_OPTIONS`). Each stage reads only its own."""
+        if name not in STAGE_OPTIONS:
+            raise ValueError(f"Formulation.stage: name={name!r} is unknown; allowed: "
+                             f"{sorted(STAGE_OPTIONS)}")
+        cls = STAGE_OPTIONS[name]
+        return cls(**{f.name: getattr(self, f.name) for f in dataclasses.fields(cls)})
+
+
+def _stage_options(stage: str, doc: str) -> type:
+    """A frozen dataclass of the ``Formulation`` fields whose metadata names ``stage``."""
+    fields = [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(Formulation)
+              if stage in f.metadata["stages"]]
+    cls = dataclasses.make_dataclass(f"{stage.capitalize() if stage != 'qp' else 'QP'}Options",
+                                     fields, frozen=True)
+    cls.__doc__ = doc + " Fields: " + ", ".join(name for name, _, _ in fields) + \
+        " (see :class:`Formulation`)."
+    cls.__module__ = __name__
+    return cls
+
+
+PerceptionOptions = _stage_options("perception", "What the perception computes: the nominal, "
+                                   "sensing and the GSFs.")
+ReferenceOptions = _stage_options("reference", "The path-tracking reference.")
+DetourOptions = _stage_options("detour", "The detour planner round stopped robots.")
+QPOptions = _stage_options("qp", "The HOCBF-MPC quadratic programme.")
+GuardOptions = _stage_options("guard", "The braking guard and the latency estimate behind the MPC.")
+# The per-stage value types, by stage name (``Formulation.stage``).
+STAGE_OPTIONS = {"perception": PerceptionOptions, "reference": ReferenceOptions,
+                 "detour": DetourOptions, "qp": QPOptions, "guard": GuardOptions}
 
 
 @dataclass(frozen=True)
@@ -416,5 +423,6 @@ def _choice(name: str, value, allowed):
         raise ValueError(f"Formulation: {name}={value!r} is not allowed; allowed: {allowed}")
 
 
-__all__ = ["MANUAL_INITIAL", "Formulation", "ParamSpace", "RewardConfig", "RobotLimits",
-           "check_field_types", "check_int", "field"]
+__all__ = ["MANUAL_INITIAL", "STAGE_OPTIONS", "DetourOptions", "Formulation", "GuardOptions",
+           "ParamSpace", "PerceptionOptions", "QPOptions", "ReferenceOptions", "RewardConfig",
+           "RobotLimits", "check_field_types", "check_int", "field"]

@@ -229,7 +229,7 @@ def _vo(name: str, cls_name: str):
         # robot whose footprint reaches into it, so the VO robots never see more).
         options.setdefault("neighbor_dist_m", SENSING_RANGE_M)
         return Controller(name, getattr(baselines, cls_name)(limits, **options),
-                          formulation=Formulation(), limits=limits)
+                          formulation=Formulation(), limits=limits, roles=("planner",))
 
     register_controller(name, mpc=False, config=_vo_config(name, getattr(baselines, cls_name)))(build)
 

@@ -1,7 +1,7 @@
 """Robustness perturbations (SPEC §7) that compose with any controller and any scenario.
 
 * ``"noise"``: :class:`PerceptionNoise`, a transform that installs :class:`NeighbourPositionNoise`
-  on the env. Every robot observes every neighbour robot at a position shifted by Gaussian noise
+  as the perception model of the env's :class:`~srl_mpc_tensordict.perception.transforms.Perception`. Every robot observes every neighbour robot at a position shifted by Gaussian noise
   (σ [m], independent per observer, neighbour and step); the GSFs (and the neighbour nominal
   trajectories they are computed from) use these positions. The ego's own state, nominal and
   reference, the static obstacles and the simulator stay exact. Controllers that see neighbours
@@ -22,7 +22,6 @@ reproducible and independent of how episodes are batched.
 
 from __future__ import annotations
 
-import copy
 import math
 import numbers
 
@@ -30,13 +29,15 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torch import nn
 from torchrl.envs import Transform
 
 from . import keys as K
 from .geometry.gsf import GSF, compute_gsf
 from .modules.guard import BrakeGuard
-from .modules.latency import LatencyAdaptiveMPC, plan_from_queue
+from .modules.latency import plan_from_queue
+from .modules.stack import Controller
+from .perception.perceiver import Scene
+from .perception.transforms import find_perception
 
 PERTURBATIONS = ("noise", "action_delay", "param_delay")
 # Paper sweep levels (SPEC §7): σ [m] for noise, K [steps] for the delays.
@@ -49,7 +50,8 @@ _NOISE_STREAM = 0x6E6F6973  # distinguishes the noise draws from the env's layou
 
 
 class NeighbourPositionNoise:
-    """Perception model for :attr:`PolygonCrowdEnv.observation_noise`: noisy neighbour positions.
+    """Perception model for :attr:`Perception.gsf_model <srl_mpc_tensordict.perception.transforms.Perception>`:
+    noisy neighbour positions.
 
     World b, observer i sees robot j ≠ i translated by ε_bij ~ N(0, σ² I₂) [m], drawn afresh every
     env step from ``numpy.random.default_rng([seed, stream, episode_b, step_b])``; ε_bii = 0.
@@ -78,30 +80,34 @@ class NeighbourPositionNoise:
         eps[:, np.arange(n), np.arange(n)] = 0.0
         return torch.as_tensor(eps, dtype=torch.float64)
 
-    def __call__(self, env, robot_world: torch.Tensor, nominal_states: torch.Tensor,
-                 active: torch.Tensor) -> GSF:
+    def __call__(self, scene: Scene, episodes: torch.Tensor, steps: torch.Tensor,
+                 visible: torch.Tensor | None, formulation, robot_world: torch.Tensor,
+                 nominal_states: torch.Tensor, active: torch.Tensor) -> GSF:
         """GSFs ``(B, N, K, ...)`` as observed through noisy neighbour positions.
 
         Args:
-            env: the :class:`PolygonCrowdEnv` (episode and step counters, footprints, obstacles,
-                formulation).
+            scene: the raw state (footprints, obstacle parts and their polygons).
+            episodes, steps: ``(B,)`` the worlds' episode indices and step counters (the root
+                ``"episode"`` and ``"step"`` entries), which key the draws.
+            visible: ``(B, N, N + M)`` bool, the objects each robot may take as neighbours, or
+                None (no sensing range).
+            formulation: the controller's formulation (neighbours K, signed overlap).
             robot_world: ``(B, N, T+1, V, 2)`` exact world vertices along the nominal trajectories.
             nominal_states: ``(B, N, T+1, 3)`` exact nominal states.
             active: ``(B, N)`` bool, robots whose GSFs are computed.
         """
         b, n, t1, v, _ = robot_world.shape
-        eps = self.offsets(env._episode, env._world_steps, n)  # (B, N_obs, N, 2)
+        eps = self.offsets(episodes, steps, n)  # (B, N_obs, N, 2)
         world = robot_world[:, None] + eps[:, :, :, None, None, :]  # (B, N_obs, N, T+1, V, 2)
         nominal = nominal_states[:, None].repeat(1, n, 1, 1, 1)
         nominal[..., :2] += eps[:, :, :, None, :]
         rows = torch.eye(n, dtype=torch.bool)[None] & active[:, :, None]  # world (b, i): row i
         obstacles, obstacle_geoms = None, None
-        if env.n_obstacles:
-            obstacles = env._obstacles.repeat_interleave(n, 0)
-            obstacle_geoms = np.repeat(env._obstacle_geoms, n, axis=0)
-        f = env.formulation
-        visible = env.visible()
-        gsf = compute_gsf(world.reshape(b * n, n, t1, v, 2), env._foot.repeat_interleave(n, 0),
+        if scene.n_obstacles:
+            obstacles = scene.obstacles.repeat_interleave(n, 0)
+            obstacle_geoms = np.repeat(scene.obstacle_geoms, n, axis=0)
+        f = formulation
+        gsf = compute_gsf(world.reshape(b * n, n, t1, v, 2), scene.footprint.repeat_interleave(n, 0),
                           nominal.reshape(b * n, n, t1, 3), obstacles, rows.reshape(b * n, n),
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                           obstacle_geoms=obstacle_geoms,
@@ -111,18 +117,12 @@ class NeighbourPositionNoise:
         return GSF(pick(gsf.neighbor), pick(gsf.direction), pick(gsf.distance))
 
 
-def _base_env(transform: Transform):
-    parent = transform.parent
-    if parent is None:
-        raise RuntimeError(f"{type(transform).__name__} must be appended to an env before use")
-    return getattr(parent, "base_env", parent)
-
-
 class PerceptionNoise(Transform):
     """Gaussian noise σ [m] on the neighbour positions the controller observes (SPEC §7).
 
-    Installs :class:`NeighbourPositionNoise` as the base env's ``observation_noise`` before every
-    reset (so the first observation is already noisy); the keys it changes are
+    Installs :class:`NeighbourPositionNoise` as the perception model of the env's
+    :class:`~srl_mpc_tensordict.perception.transforms.Perception` before every reset (so the
+    first observation is already noisy); the keys it changes are
     ``("agents","gsf",*)`` and ``("agents","observation","gsf")``. σ = 0 installs nothing.
 
     Args:
@@ -135,7 +135,7 @@ class PerceptionNoise(Transform):
         self.model = NeighbourPositionNoise(sigma_m, seed) if sigma_m > 0 else None
 
     def _reset_env_preprocess(self, tensordict):
-        _base_env(self).observation_noise = self.model
+        find_perception(self.container, type(self).__name__).gsf_model = self.model
         return super()._reset_env_preprocess(tensordict)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -404,51 +404,69 @@ class _GuardedMPC(TensorDictSequential):
         self.limits = mpc.limits
 
 
-def _merge_guard(module: nn.Module) -> nn.Module:
-    """A copy of a controller sequence with each (MPC stage, BrakeGuard) pair as a
-    :class:`_GuardedMPC` (the module itself where there is none). A
-    :class:`~srl_mpc_tensordict.modules.latency.LatencyAdaptiveMPC` gives up its stages: a known
-    delay is compensated instead of estimated."""
+def _checked_controller(controller) -> Controller:
+    if not isinstance(controller, Controller):
+        raise TypeError(f"make_perturbation: controller must be a Controller (make_controller, "
+                        f"controller_stack or Controller(name, *stages)); got "
+                        f"{type(controller).__name__}")
+    return controller
 
-    if not isinstance(module, TensorDictSequential) or isinstance(module.module, nn.ModuleDict):
-        return module
-    children, out = [], []
-    for m in module.module:
-        children += list(m.module) if isinstance(m, LatencyAdaptiveMPC) else [m]
-    for m in children:
-        if isinstance(m, BrakeGuard) and out and _is_mpc_stage(out[-1]):
-            out[-1] = _GuardedMPC(out[-1], m)
+
+def _wrap_roles(controller: Controller, match, wrap) -> tuple[Controller, int]:
+    """The controller with each stage where ``match(role, module)`` replaced by ``wrap(module)``
+    (the other stages shared), and how many were wrapped."""
+    stages = controller.stages()
+    hits = [match(r, m) for r, m in stages]
+    if not any(hits):
+        return controller, 0
+    return controller.with_stages([(r, wrap(m)) if hit else (r, m)
+                                   for (r, m), hit in zip(stages, hits)]), sum(hits)
+
+
+def _mpc_role(role: str, module) -> bool:
+    """The MPC stage (with the latency estimate round it, if any); a stage of no declared role
+    counts when it reads λ and writes the action."""
+    return role in ("mpc", "latency_mpc") or (role == "stage" and _is_mpc_stage(module))
+
+
+def _noisy_raw_states(controller: Controller, sigma_m: float, seed: int) -> Controller:
+    """The controller with each stage that reads the neighbours' raw states (a ``"planner"``, the
+    ``"guard"``, the guard inside a ``"latency_mpc"``, or an undeclared stage by its keys) in
+    :class:`NoisyNeighbourStates`."""
+    noisy = lambda m: NoisyNeighbourStates(m, sigma_m, seed)
+    out = []
+    for role, m in controller.stages():
+        if role in ("planner", "guard") or (role == "stage" and _reads_raw_neighbours(m)):
+            m = noisy(m)
+        elif role == "latency_mpc" and m.guard_stage is not None:
+            m = m.with_guard(noisy(m.guard_stage))
+        out.append((role, m))
+    return controller.with_stages(out)
+
+
+def _compensated(controller: Controller, steps: int) -> tuple[Controller, int]:
+    """The controller with its MPC stage, and the guard behind it, inside one
+    :class:`DelayCompensatedMPC`. A ``latency_mpc`` stage gives up its estimate: a known delay is
+    compensated instead of estimated."""
+    stages, out, count, i = controller.stages(), [], 0, 0
+    while i < len(stages):
+        role, m = stages[i]
+        nxt = stages[i + 1] if i + 1 < len(stages) else None
+        if role == "latency_mpc":
+            inner = m.mpc if m.guard_stage is None else _GuardedMPC(m.mpc, m.guard_stage)
+        elif _mpc_role(role, m) and nxt is not None and (nxt[0] == "guard"
+                                                         or isinstance(nxt[1], BrakeGuard)):
+            inner, i = _GuardedMPC(m, nxt[1]), i + 1
+        elif _mpc_role(role, m):
+            inner = m
         else:
-            out.append(m)
-    if len(out) == len(children) == len(module.module):
-        return module
-    new = copy.copy(module)
-    new._modules = dict(module._modules)
-    new.module = nn.ModuleList(out)
-    return new
-
-
-def _wrap_stages(module: nn.Module, match, wrap) -> tuple[nn.Module, int]:
-    """A copy of ``module`` with every stage where ``match(stage)`` replaced by ``wrap(stage)``
-    (sequences are copied along the path, other modules shared; a :class:`_GuardedMPC` is one
-    stage); returns (module, count)."""
-    if not isinstance(module, TensorDictSequential) or isinstance(module, _GuardedMPC):
-        return (wrap(module), 1) if match(module) else (module, 0)
-    children = module.module
-    if isinstance(children, nn.ModuleDict):
-        items = {k: _wrap_stages(m, match, wrap) for k, m in children.items()}
-        count = sum(c for _, c in items.values())
-        new_children = nn.ModuleDict({k: m for k, (m, _) in items.items()})
-    else:
-        items = [_wrap_stages(m, match, wrap) for m in children]
-        count = sum(c for _, c in items)
-        new_children = nn.ModuleList([m for m, _ in items])
-    if not count:
-        return module, 0
-    new = copy.copy(module)
-    new._modules = dict(module._modules)
-    new.module = new_children
-    return new, count
+            out.append((role, m))
+            i += 1
+            continue
+        out.append(("mpc", DelayCompensatedMPC(inner, steps)))
+        count += 1
+        i += 1
+    return (controller.with_stages(out) if count else controller), count
 
 
 def _check_level(name: str, level) -> float | int:
@@ -477,10 +495,10 @@ def make_perturbation(name: str, level, controller, seed: int = 0, compensate: b
             protocol, the MPC ignores the delay).
 
     Returns:
-        ``(controller, transforms)``: the controller to run (a copy with its MPC stage wrapped for
-        ``"param_delay"``, or its raw-state stages wrapped in :class:`NoisyNeighbourStates` for
-        ``"noise"`` on the VO baselines; otherwise the one given) and the env transforms to
-        append.
+        ``(controller, transforms)``: the controller to run and the env transforms to append. The
+        controller is a new :class:`Controller` (:meth:`Controller.with_stages`) with its
+        ``"mpc"`` stage wrapped for ``"param_delay"``, or its ``"planner"`` stages (the VO
+        baselines) in :class:`NoisyNeighbourStates` for ``"noise"``; otherwise the one given.
 
     Raises:
         ValueError: unknown name, bad level, or ``"param_delay"`` on a controller without an MPC
@@ -489,23 +507,22 @@ def make_perturbation(name: str, level, controller, seed: int = 0, compensate: b
     if name not in PERTURBATIONS:
         raise ValueError(f"perturbation={name!r} is unknown; allowed: {list(PERTURBATIONS)}")
     level = _check_level(name, level)
+    controller = _checked_controller(controller)
     if name == "noise":
         if level > 0:
-            controller, _ = _wrap_stages(controller, _reads_raw_neighbours,
-                                         lambda m: NoisyNeighbourStates(m, level, seed))
+            controller = _noisy_raw_states(controller, level, seed)
         return controller, [PerceptionNoise(level, seed)]
     if name == "action_delay":
         if compensate and level > 0:
             # The guard goes inside the compensation: it checks the command from the predicted
             # state, and the FIFO holds what the robot will apply.
-            controller, count = _wrap_stages(_merge_guard(controller), _is_mpc_stage,
-                                             lambda m: DelayCompensatedMPC(m, level))
+            controller, count = _compensated(controller, level)
             if not count:
                 label = getattr(controller, "name", type(controller).__name__)
                 raise ValueError(f"compensate=True needs a controller with an MPC stage; "
                                  f"controller={label!r} has none")
         return controller, [ActionDelay(level)]
-    wrapped, count = _wrap_stages(controller, _is_mpc_stage, lambda m: DelayedParamsMPC(m, level))
+    wrapped, count = _wrap_roles(controller, _mpc_role, lambda m: DelayedParamsMPC(m, level))
     if not count:
         label = getattr(controller, "name", type(controller).__name__)
         raise ValueError(f"perturbation='param_delay' needs a controller with an MPC stage reading "

@@ -85,3 +85,55 @@ def test_a_registered_controller_is_made_by_name():
         controllers._BUILDERS.pop("stand_still")
     with pytest.raises(ValueError, match=r"controller='stand_still' is unknown; allowed: \["):
         make_controller("stand_still")
+
+
+def test_formulation_stages_hold_only_their_own_fields():
+    """Every Formulation field is read by at least one stage; each stage's value type holds
+    exactly the fields whose metadata names it, with the Formulation's values."""
+    import dataclasses
+
+    from srl_mpc_tensordict.config import STAGE_OPTIONS, Formulation
+
+    f = Formulation(gamma=0.5, guard_margin_m=0.01, detour_margin_m=0.2, ref_taper_m=0.5)
+    for field in dataclasses.fields(Formulation):
+        assert field.metadata["stages"], field.name
+        assert set(field.metadata["stages"]) <= set(STAGE_OPTIONS), field.name
+    for name, cls in STAGE_OPTIONS.items():
+        opts = f.stage(name)
+        assert isinstance(opts, cls)
+        own = {fl.name for fl in dataclasses.fields(Formulation) if name in fl.metadata["stages"]}
+        assert {fl.name for fl in dataclasses.fields(opts)} == own
+        assert all(getattr(opts, k) == getattr(f, k) for k in own)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            opts.horizon = 3
+    assert not hasattr(f.stage("qp"), "guard_margin_m")
+    assert not hasattr(f.stage("guard"), "gamma")
+    with pytest.raises(ValueError, match="name='planner' is unknown; allowed"):
+        f.stage("planner")
+
+
+def test_literal_reading_is_pinned_per_field():
+    """The paper's literal reading (SPEC §4): path reference, ρ_obs 100, ω charged by w_u, no
+    taper / turn / detour / guard / static d_safe; the rest as the defaults."""
+    from srl_mpc_tensordict.config import Formulation
+
+    lit = Formulation.literal()
+    assert (lit.reference, lit.rho_obs, lit.omega_weight_scale, lit.ref_taper_m) == ("path", 100.0, 1.0, 0.0)
+    assert (lit.avoid_turn_rad, lit.detour, lit.guard, lit.static_d_safe_m) == (0.0, False, False, None)
+    assert (lit.horizon, lit.n_neighbors, lit.n_cbf, lit.hocbf_horizon, lit.gamma) == (5, 5, 3, 3, 0.9)
+    assert Formulation.literal(gamma=0.5).gamma == 0.5
+
+
+def test_each_stage_module_reads_its_own_options():
+    from srl_mpc_tensordict.config import Formulation, GuardOptions, QPOptions
+    from srl_mpc_tensordict.modules.guard import BrakeGuard
+    from srl_mpc_tensordict.modules.mpc import SRLMPCModule
+    from srl_mpc_tensordict.perception.perceiver import Perceiver
+
+    f = Formulation(guard_margin_m=0.02)
+    assert isinstance(SRLMPCModule(f).options, QPOptions)
+    assert BrakeGuard.for_formulation(f)[0].margin_m == 0.02
+    assert isinstance(f.stage("guard"), GuardOptions)
+    p = Perceiver(1, 2, f)
+    assert not hasattr(p, "formulation")
+    assert p.reference_options.reference == f.reference and p.detour_options.detour == f.detour

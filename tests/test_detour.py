@@ -10,6 +10,7 @@ import torch
 from srl_mpc_tensordict.config import Formulation
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.guidance.detour import ParkedDetour
+from srl_mpc_tensordict.perception.transforms import find_perception
 
 RADIUS, MARGIN = 0.3, 0.1
 
@@ -119,7 +120,7 @@ def test_env_reference_unchanged_for_a_robot_whose_line_is_free():
         td = env.step(td)
         assert td["next", "agents", "arrived"][0, 1:].all()
         refs.append(td["next", "agents", "reference", "states"][0, 0])
-    maps = env.base_env.perceiver.detour._clears[0].values()
+    maps = find_perception(env).perceiver.detour._clears[0].values()
     assert any(np.isfinite(c).any() for c in maps)  # the parked robots are on the map
     torch.testing.assert_close(refs[0], refs[1], rtol=0, atol=0)
 
@@ -137,7 +138,7 @@ def test_an_episode_does_not_depend_on_the_worlds_before_it():
     def make():
         env = make_env("random_polygon", n_robots=12, num_envs=1, seed=5,
                        world=WorldConfig(max_steps=150), **ctrl.env_kwargs())
-        planner = env.base_env.perceiver.detour
+        planner = find_perception(env).perceiver.detour
         aim = planner.aim
 
         def spy(*a, **k):

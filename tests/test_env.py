@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.envs import SCENARIOS, make_env
 from srl_mpc_tensordict.geometry import to_world
+from srl_mpc_tensordict.perception.transforms import find_perception
 
 SQ = [[-0.2, -0.2], [0.2, -0.2], [0.2, 0.2], [-0.2, 0.2]]
 
@@ -337,20 +338,32 @@ def test_partial_training_reset_observes_as_a_full_observation():
     world computed right after (GSFs, nearest distances and detour references included)."""
     env = make_env("random_polygon", n_robots=12, num_envs=4, seed=3, mode="training")
     base = env.base_env
-    assert base.perceiver.detour is not None
-    checked, real_reset = [], base._reset
+    perception = find_perception(env)
+    checked, real_reset, real_perceive = [], base._reset, perception._reset
+    assert perception.formulation.detour
 
     def reset(tensordict=None, **kw):
         out = real_reset(tensordict, **kw)
-        if tensordict is not None and base.perceiver.last_gsf is not None:
+        if tensordict is not None and base._last_nearest is not None:
             full = base._observe()
-            for key in out.keys(True, True):
-                if key in full.keys(True, True):
-                    torch.testing.assert_close(out.get(key), full.get(key), msg=str(key))
+            for key in full.keys(True, True):
+                torch.testing.assert_close(out.get(key), full.get(key), msg=str(key))
+        return out
+
+    def perceive(tensordict, tensordict_reset):
+        out = real_perceive(tensordict, tensordict_reset)
+        if tensordict is not None and K.RESET in tensordict.keys(True):
+            full = perception.perceiver.observe(base.scene())
+            leaves = [((k, sub), v) for k, d in full.items() if isinstance(d, dict)
+                      for sub, v in d.items()] + [((k,), v) for k, v in full.items()
+                                                  if not isinstance(v, dict)]
+            for key, value in leaves:
+                torch.testing.assert_close(out.get((K.AGENTS, *key)), value, msg=str(key))
             checked.append(tensordict.get(K.RESET).reshape(4, 12).any(1).sum().item())
         return out
 
     base._reset = reset
+    perception._reset = perceive
 
     def go_to_goal(td):
         state, goal = td.get((K.AGENTS, "state")), td.get((K.AGENTS, "goal"))
@@ -362,4 +375,5 @@ def test_partial_training_reset_observes_as_a_full_observation():
     with torch.no_grad():
         env.rollout(150, go_to_goal, break_when_any_done=False)
     assert base._arrived.any() and base.stats["collisions"].sum() > 0
+    assert perception.perceiver.detour is not None
     assert checked and min(checked) < 4, "no reset that left some worlds as they were"

@@ -14,6 +14,7 @@ from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.controllers import Controller, make_controller
 from srl_mpc_tensordict.envs import WorldConfig, make_env
 from srl_mpc_tensordict.modules.mpc import SRLMPCModule
+from srl_mpc_tensordict.perception.transforms import find_perception
 from srl_mpc_tensordict.perturbations import (
     ActionDelay,
     DelayedParamsMPC,
@@ -198,7 +199,7 @@ def test_noise_changes_gsfs_not_the_simulator():
 def test_noise_model_at_zero_sigma_matches_exact_gsf():
     exact = make_env("nonconvex", n_robots=6, num_envs=2, seed=2).reset()
     env = make_env("nonconvex", n_robots=6, num_envs=2, seed=2)
-    env.base_env.observation_noise = NeighbourPositionNoise(0.0)
+    find_perception(env).gsf_model = NeighbourPositionNoise(0.0)
     forced = env.reset()
     assert torch.equal(forced[K.GSF_NEIGHBOR], exact[K.GSF_NEIGHBOR])
     assert torch.allclose(forced[K.GSF_DISTANCE], exact[K.GSF_DISTANCE], atol=1e-6)

@@ -9,6 +9,7 @@ from tensordict import TensorDict
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.config import ParamSpace
 from srl_mpc_tensordict.envs import make_env
+from srl_mpc_tensordict.perception.transforms import find_perception
 from srl_mpc_tensordict.policy import (
     LOG_PROB,
     PolicyNetworks,
@@ -400,5 +401,5 @@ def test_frozen_lambda_space_survives_save_and_load(tmp_path):
     td.set(K.MPC_PARAMS, torch.tensor([[[0.5, 2.0, 0.4]] * 3]))  # w_u outside the one-point Λ
     td.set(K.ACTION, torch.zeros(1, 3, 2))
     env.step(td)
-    assert torch.allclose(env.base_env.perceiver.params[0, :, 1], torch.full((3,), 10.0, dtype=torch.float64))
-    assert torch.allclose(env.base_env.perceiver.params[0, :, 0], torch.full((3,), 0.5, dtype=torch.float64))
+    assert torch.allclose(find_perception(env).perceiver.params[0, :, 1], torch.full((3,), 10.0, dtype=torch.float64))
+    assert torch.allclose(find_perception(env).perceiver.params[0, :, 0], torch.full((3,), 0.5, dtype=torch.float64))

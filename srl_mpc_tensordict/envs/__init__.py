@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from torchrl.envs import Compose, TransformedEnv
+
+from ..perception.transforms import Perception
 from .crowd_env import PolygonCrowdEnv
 from .scenarios import SCENARIOS, Layout, WorldConfig, load_world_file, sample_layout
 
@@ -17,7 +20,12 @@ def make_env(
     transforms=None,
     **kwargs,
 ):
-    """Build a :class:`PolygonCrowdEnv` (GSFs, nominal and reference included) as a ``TransformedEnv``.
+    """The project env: ``TransformedEnv(PolygonCrowdEnv(...), Compose(Perception(...), *transforms))``.
+
+    The simulator writes the raw keys; the :class:`~srl_mpc_tensordict.perception.transforms.Perception`
+    transform adds the nominal, the reference with the detour, the GSFs and the policy's
+    observation, with the env's formulation, limits and λ space, exactly as it does on a user's
+    own env (``ctrl.perception()``).
 
     Args:
         scenario: a name of ``SCENARIOS``, ``"custom"`` (pass ``robots=[...]``, ``obstacles=[...]``)
@@ -27,8 +35,6 @@ def make_env(
         **kwargs: ``world``, ``limits``, ``formulation``, ``params``, ``reward``, ``robots``,
             ``obstacles``, ``device``.
     """
-    from torchrl.envs import Compose, TransformedEnv
-
     if scenario not in SCENARIOS and (str(scenario).endswith((".yaml", ".yml")) or Path(str(scenario)).is_file()):
         kwargs.update(load_world_file(scenario))
         scenario = "custom"
@@ -37,7 +43,11 @@ def make_env(
         transforms = []
     elif not isinstance(transforms, (list, tuple)):
         transforms = [transforms]
-    return TransformedEnv(env, Compose(*transforms))
+    perception = Perception(env.formulation, env.limits, env.param_space,
+                            extent_m=(-1.0, env.world.size_m + 1.0), pad_vertices=env.max_vertices)
+    env = TransformedEnv(env, Compose(perception, *transforms))
+    env.observation_spec  # noqa: B018 (builds the specs now, and with them the perceiver)
+    return env
 
 
 __all__ = ["PolygonCrowdEnv", "SCENARIOS", "Layout", "WorldConfig", "make_env", "sample_layout"]

@@ -1,20 +1,19 @@
-"""``PolygonCrowdEnv``: N differential-drive robots with convex polygon footprints per world.
+"""``PolygonCrowdEnv``: the simulator of N differential-drive robots with convex polygon footprints.
 
-Batch ``[num_envs]`` worlds × N robots, multi-agent group ``"agents"``. Every step the env also
-produces what the HOCBF-MPC and the policy read (SPEC §3–4, §8): nominal trajectories, the
-path-tracking reference, GSFs and the policy observations.
+Batch ``[num_envs]`` worlds × N robots, multi-agent group ``"agents"``. The env holds the physics
+only: poses, velocities, contacts (continuous over each step), done flags and the reward
+(``envs/reward.py``). It writes the raw keys of SPEC §8.1; everything a controller reads beyond
+them (nominal, reference with the detour, GSFs, the policy's observation) is added by the
+perception transform, :class:`~srl_mpc_tensordict.perception.transforms.Perception`, which
+``make_env`` appends, as it would to any other env that writes these keys.
 
-Specs (B = num_envs, N = robots, V = max vertices, T = horizon, K = neighbours, M = obstacle parts)::
+Specs of the raw env (B = num_envs, N = robots, V = max vertices, M = obstacle parts)::
 
-    observation: agents (B, N): state (3), velocity (2), goal (2), start (2), footprint (V, 2),
-                 arrived/collided/active (1) bool, nearest_distance (1),
-                 nominal: states (T+1, 3), controls (T, 2); reference: states (T, 3), controls (T, 2),
-                 gsf: neighbor (K) int64, direction (K, T, 2), distance (K, T), static (K) bool
-                 (a stopped robot or an obstacle part; with ``static_d_safe_range_m`` only for
-                 robots that near their goals),
-                 observation: gsf (3, K, T), self (4), mpc_params (3)
-                 root: episode () int64, step () int64, obstacles.vertices (M, V_o, 2) if M > 0
-    action:      agents.action (2) = v [m/s], ω [rad/s]
+    observation: agents (B, N): state (3), velocity (2), goal (2), start (2), footprint (V, 2)
+                 float64; arrived/collided/active (1) bool; nearest_distance (1) float32
+                 root: episode () int64, step () int64, obstacles.vertices (M, V_o, 2) float64 if M > 0
+    action:      agents.action (2) = v [m/s], ω [rad/s]; optionally agents.mpc_params (3), the λ the
+                 controller applied (the reward's own-d_safe barrier reads its d_safe)
     reward:      agents.reward (1)
     done:        done/terminated/truncated (1) per world and per robot (agents.*)
 
@@ -39,7 +38,7 @@ from ..dynamics import apply_command_limits, unicycle_step
 from ..geometry.ccd import swept_contact, swept_discs_near
 from ..geometry.gsf import nearest_and_contact, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
-from ..perception.perceiver import Perceiver, Scene
+from ..perception.perceiver import Scene
 from .reward import crowd_reward
 from .scenarios import Layout, WorldConfig, _heading, _Placer, custom_layout, sample_layout
 
@@ -59,10 +58,6 @@ class PolygonCrowdEnv(EnvBase):
     """
 
     batch_locked = True
-    # Optional perception model (perturbations.py): a callable
-    # (env, robot_world (B,N,T+1,V,2), nominal_states (B,N,T+1,3), active (B,N)) -> GSF that
-    # replaces the exact GSFs the controller observes; the simulator itself stays exact.
-    observation_noise = None
 
     def __init__(
         self,
@@ -115,11 +110,6 @@ class PolygonCrowdEnv(EnvBase):
         if f.detour and not f.detour_goal_shift_m < self.world.goal_tolerance_m:
             raise ValueError(f"Formulation: detour_goal_shift_m={f.detour_goal_shift_m} must be < the "
                              f"arrival radius goal_tolerance_m={self.world.goal_tolerance_m}")
-        # Everything the controllers read beyond the raw state (nominal, reference with the
-        # detour, sensing, GSFs) comes from the perception stage, the same one that
-        # ``perception.Perception`` runs on any other env.
-        self.perceiver = Perceiver(num_envs, n_robots, self.formulation, self.limits, self.param_space,
-                                   extent_m=(-1.0, self.world.size_m + 1.0))
         # The last observation's contact distances, which a partial training reset reuses for
         # the worlds it did not redraw (``_observe(worlds=...)``).
         self._last_nearest = None
@@ -141,6 +131,9 @@ class PolygonCrowdEnv(EnvBase):
         self._robot_steps = torch.zeros(b, n, dtype=torch.long)
         self._slow_steps = torch.zeros(b, n, dtype=torch.long)  # consecutive slow steps (stall reward)
         self._world_steps = torch.zeros(b, dtype=torch.long)
+        # Each robot's d_safe [m] as its controller last applied it (agents.mpc_params of the
+        # step's input, held in the λ box; the reward's "own" barrier measures against it).
+        self._d_safe = torch.full((b, n), float(self.param_space.initial[2]), dtype=f64)
         self._episode = torch.zeros(b, dtype=torch.long)
         self._obstacles = torch.zeros(b, self.n_obstacles, self.obstacle_vertices, 2, dtype=f64)
         self._obstacle_geoms = None
@@ -164,27 +157,15 @@ class PolygonCrowdEnv(EnvBase):
     # ------------------------------------------------------------------ specs
     def _make_spec(self):
         b, n = self.batch_size[0], self.n_robots
-        t, k, v = self.formulation.horizon, self.formulation.n_neighbors, self.max_vertices
-        lim, ps = self.limits, self.param_space
+        v, lim = self.max_vertices, self.limits
         bn = (b, n)
         C = functools.partial(Composite, device=self.device)  # a device-less Composite cannot hold a key named "self"
         u = lambda *s, dtype=torch.float32: Unbounded(shape=(*bn, *s), dtype=dtype)
         flag = lambda: Categorical(2, shape=(*bn, 1), dtype=torch.bool)
+        d = lambda *s: Unbounded(shape=(*bn, *s), dtype=torch.float64)
         agents = C(
-            state=u(3), velocity=u(2), goal=u(2), start=u(2), footprint=u(v, 2),
+            state=d(3), velocity=d(2), goal=d(2), start=d(2), footprint=d(v, 2),
             arrived=flag(), collided=flag(), active=flag(), nearest_distance=u(1),
-            nominal=C(states=u(t + 1, 3), controls=u(t, 2), shape=bn),
-            reference=C(states=u(t, 3), controls=u(t, 2), shape=bn),
-            gsf=C(
-                neighbor=Bounded(-1, n + self.n_obstacles - 1, shape=(*bn, k), dtype=torch.long),
-                direction=Bounded(-1.0, 1.0, shape=(*bn, k, t, 2)),
-                distance=u(k, t),
-                static=Categorical(2, shape=(*bn, k), dtype=torch.bool),
-                shape=bn,
-            ),
-            observation=C({"gsf": u(3, k, t), "self": u(4)}, shape=bn),
-            mpc_params=Bounded(torch.tensor(ps.low).expand(*bn, 3), torch.tensor(ps.high).expand(*bn, 3),
-                               shape=(*bn, 3)),
             shape=bn,
         )
         obs = C(
@@ -195,7 +176,8 @@ class PolygonCrowdEnv(EnvBase):
         )
         if self.n_obstacles:
             obs["obstacles"] = C(
-                vertices=Unbounded(shape=(b, self.n_obstacles, self.obstacle_vertices, 2)), shape=(b,)
+                vertices=Unbounded(shape=(b, self.n_obstacles, self.obstacle_vertices, 2),
+                                   dtype=torch.float64), shape=(b,)
             )
         self.observation_spec = obs
         low = torch.tensor([lim.v_min_mps, -lim.w_max_radps]).expand(*bn, 2)
@@ -242,7 +224,7 @@ class PolygonCrowdEnv(EnvBase):
         self._robot_steps[bi] = 0
         self._slow_steps[bi] = 0
         self._world_steps[bi] = 0
-        self.perceiver.reset_worlds([bi])
+        self._d_safe[bi] = float(self.param_space.initial[2])
         for key, val in self.stats.items():
             val[bi] = -1 if key == "arrive_step" else 0
         self.stats["spawned"][bi] = n
@@ -284,11 +266,10 @@ class PolygonCrowdEnv(EnvBase):
             self._vel[bi, i] = 0.0
             self._collided[bi, i] = False
             self._arrived[bi, i] = False
-            self.perceiver.reset_robot(bi, i)
+            self._d_safe[bi, i] = float(self.param_space.initial[2])
             self._robot_steps[bi, i] = 0
             self._slow_steps[bi, i] = 0
             self.stats["spawned"][bi] += 1
-        self.perceiver.reset_detour([bi])
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -373,6 +354,16 @@ class PolygonCrowdEnv(EnvBase):
             raise ValueError(f"agents.action is not finite for (world, robot) {where[:10]}")
         return action
 
+    def _take_d_safe(self, tensordict: TensorDictBase) -> None:
+        """Keep each robot's applied d_safe from the step's ``agents.mpc_params`` (if given):
+        non-finite entries keep the last value, the rest are held in the λ box."""
+        if K.MPC_PARAMS not in tensordict.keys(True):
+            return
+        b, n = self.batch_size[0], self.n_robots
+        d = tensordict.get(K.MPC_PARAMS).to(torch.float64).reshape(b, n, 3)[..., 2]
+        ps = self.param_space
+        self._d_safe = torch.where(torch.isfinite(d), d, self._d_safe).clamp(ps.low[2], ps.high[2])
+
     def _contacts(self, state_before: torch.Tensor, active: torch.Tensor):
         """World vertices (B, N, V, 2), nearest distances (B, N) and contacts (B, N) bool after
         the move from ``state_before`` (continuous over the step when configured)."""
@@ -388,7 +379,7 @@ class PolygonCrowdEnv(EnvBase):
         lim, rc = self.limits, self.reward_cfg
         action = self._checked_action(tensordict)
         active = ~(self._arrived | self._collided)
-        self.perceiver.take_commands(tensordict)
+        self._take_d_safe(tensordict)
         v, w = apply_command_limits(torch.nan_to_num(action), self._vel, active, lim).unbind(-1)
         state_before = self._state
         d_goal_before = (self._state[..., :2] - self._goal).norm(dim=-1)
@@ -420,7 +411,7 @@ class PolygonCrowdEnv(EnvBase):
         self._slow_steps = torch.where(slow, self._slow_steps + 1, torch.zeros_like(self._slow_steps))
         reward = crowd_reward(
             rc, arrived=new_arr, collided=new_col, active=active, nearest=nearest,
-            d_safe=self.perceiver.params[..., 2] if rc.barrier == "own" else rc.d_safe_min_m,
+            d_safe=self._d_safe if rc.barrier == "own" else rc.d_safe_min_m,
             progress_m=d_goal_before - d_goal_after, stalled=self._slow_steps >= rc.stall_steps)
         out = self._observe(world_v=world_v, nearest=nearest)
         reward = self._set_done(out, active, stopped, new_arr | new_col, reward)
@@ -535,19 +526,13 @@ class PolygonCrowdEnv(EnvBase):
                      self._collided, self._obstacles if self.n_obstacles else None,
                      self._obstacle_geoms)
 
-    def visible(self) -> torch.Tensor | None:
-        """``(B, N, N + M)`` bool: the objects each robot may take as GSF neighbours (see
-        :meth:`Perceiver.visible`); None without a sensing range."""
-        return self.perceiver.visible(self.n_obstacles)
-
     def _observe(self, world_v=None, nearest=None, worlds: torch.Tensor | None = None
                  ) -> TensorDictBase:
-        """The observation of every world. ``worlds`` ((B,) bool, training resets only): the
-        worlds whose state changed since the last call; the shapely queries and detour plans of
-        the others are taken from that call (they would give the same answer)."""
+        """The raw observation of every world (SPEC §8.1). ``worlds`` ((B,) bool, training resets
+        only): the worlds whose state changed since the last call; the contact distances of the
+        others are taken from that call (they would give the same answer)."""
         b, n = self.batch_size[0], self.n_robots
-        if worlds is not None and (self.observation_noise is not None
-                                   or self.perceiver.last_gsf is None):
+        if worlds is not None and self._last_nearest is None:
             worlds = None
         if world_v is None:
             world_v = to_world(self._foot, self._state)
@@ -556,20 +541,15 @@ class PolygonCrowdEnv(EnvBase):
             if worlds is not None:
                 nearest = torch.where(worlds[:, None], nearest, self._last_nearest)
         self._last_nearest = nearest
-        noise = self.observation_noise
-        gsf_fn = None if noise is None else (lambda rw, nom, active: noise(self, rw, nom, active))
-        seen = self.perceiver.observe(self.scene(), world_v, worlds, gsf_fn)
-        f32 = lambda x: x.to(torch.float32)
         agents = {
-            "state": f32(self._state), "velocity": f32(self._vel), "goal": f32(self._goal),
-            "start": f32(self._start), "footprint": f32(self._foot),
+            "state": self._state.clone(), "velocity": self._vel.clone(), "goal": self._goal.clone(),
+            "start": self._start.clone(), "footprint": self._foot.clone(),
             "arrived": self._arrived[..., None].clone(), "collided": self._collided[..., None].clone(),
             "active": ~(self._arrived | self._collided)[..., None],
-            "nearest_distance": f32(nearest.clamp_max(1e3)[..., None]),
-            **seen,
+            "nearest_distance": nearest.clamp_max(1e3)[..., None].to(torch.float32),
         }
         data = {"agents": TensorDict(agents, batch_size=[b, n]),
                 "episode": self._episode.clone(), "step": self._world_steps.clone()}
         if self.n_obstacles:
-            data["obstacles"] = TensorDict({"vertices": f32(self._obstacles)}, batch_size=[b])
+            data["obstacles"] = TensorDict({"vertices": self._obstacles.clone()}, batch_size=[b])
         return TensorDict(data, batch_size=[b], device=self.device)

@@ -103,6 +103,7 @@ class BrakeGuard(TensorDictModuleBase):
     def for_formulation(cls, formulation, limits: RobotLimits | None = None,
                         goal_tolerance_m: float = 0.3) -> list[BrakeGuard]:
         """``[BrakeGuard]`` where ``formulation.guard`` is set, else ``[]`` (pipeline stages)."""
+        formulation = formulation.stage("guard")  # the guard reads only its own options
         if not formulation.guard:
             return []
         return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m,

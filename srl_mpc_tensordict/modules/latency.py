@@ -69,6 +69,11 @@ class LatencyAdaptiveMPC(TensorDictSequential):
     def guard_stage(self):
         return self.module[1] if len(self.module) > 1 else None
 
+    def with_guard(self, guard) -> LatencyAdaptiveMPC:
+        """The same stage (MPC, settings) with ``guard`` behind the MPC instead."""
+        return LatencyAdaptiveMPC(self.mpc, guard, max_steps=self.max_steps, limits=self.limits,
+                                  tol=self.tol)
+
     def reset(self):
         # issued commands, newest last: (max_steps + 1, B, N, 2); mismatches (B, N, max_steps + 1)
         self._issued: torch.Tensor | None = None

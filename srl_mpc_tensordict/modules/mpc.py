@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from srl_mpc_tensordict import keys
-from srl_mpc_tensordict.config import Formulation, RobotLimits
+from srl_mpc_tensordict.config import Formulation, QPOptions, RobotLimits
 from srl_mpc_tensordict.dynamics import (
     brake_controls,
     unicycle_rollout,
@@ -235,7 +235,7 @@ class SoftQP:
     P: np.ndarray
 
     @classmethod
-    def of(cls, formulation: Formulation, limits: RobotLimits, n_r: int, n_e: int) -> SoftQP:
+    def of(cls, formulation: QPOptions, limits: RobotLimits, n_r: int, n_e: int) -> SoftQP:
         T = formulation.horizon
         n_u = 2 * T
         lo = np.tile([limits.v_min_mps, -limits.w_max_radps], T).astype(np.float64)
@@ -431,6 +431,10 @@ class SRLMPCModule(TensorDictModuleBase):
     ):
         super().__init__()
         self.formulation = formulation if formulation is not None else Formulation()
+        # The stage reads only its own options (the QP's, ``QPOptions``); the whole record
+        # travels with the controller (``controller_stack``) so that its env produces what it
+        # reads.
+        self.options = self.formulation.stage("qp")
         self.limits = limits if limits is not None else RobotLimits()
         if solver not in SOLVERS:
             raise ValueError(f"SRLMPCModule: solver={solver!r} is unknown; allowed: {list(SOLVERS)}")
@@ -450,7 +454,7 @@ class SRLMPCModule(TensorDictModuleBase):
             keys.REFERENCE_STATES, keys.REFERENCE_CONTROLS, keys.GSF_NEIGHBOR, keys.GSF_DIRECTION,
             keys.GSF_DISTANCE, keys.MPC_PARAMS,
         ]
-        if self.formulation.static_d_safe_m is not None:
+        if self.options.static_d_safe_m is not None:
             self.in_keys.append(keys.GSF_STATIC)
         self.out_keys = [keys.ACTION, keys.PLAN_STATES, keys.PLAN_CONTROLS, keys.MPC_STATUS]
         # The layer is kept out of the module tree on purpose: cvxpylayers registers its problem
@@ -458,7 +462,7 @@ class SRLMPCModule(TensorDictModuleBase):
         # weights. In the tree they would enter every state_dict and every collector weight
         # update, and Ray's weight sync cannot send sparse tensors ("Sparse CSR tensors do not
         # have is_contiguous"). Pickling (collector workers) still carries the layer.
-        f = self.formulation
+        f = self.options
         self.qp = SoftQP.of(f, self.limits, 2 * f.horizon if cost_factor == "qr" else 5 * f.horizon,
                             self.n_safety)
         object.__setattr__(self, "_layer", self._build_layer())
@@ -467,7 +471,7 @@ class SRLMPCModule(TensorDictModuleBase):
     @property
     def n_safety(self) -> int:
         """Number of penalised residuals per robot (slack count)."""
-        f = self.formulation
+        f = self.options
         if f.penalty == "hocbf":
             return f.n_cbf * f.hocbf_horizon
         if f.penalty == "distance":
@@ -494,7 +498,7 @@ class SRLMPCModule(TensorDictModuleBase):
 
     def qp_parameters(self, x: _Inputs) -> tuple[torch.Tensor, ...]:
         """Differentiable QP data ``(M, m, u_prev, G, h)`` for flattened inputs (B, ...) (float64)."""
-        f, lim = self.formulation, self.limits
+        f, lim = self.options, self.limits
         T = f.horizon
         s0 = x.state
         th0 = s0[:, 2]
@@ -582,7 +586,7 @@ class SRLMPCModule(TensorDictModuleBase):
             warnings.warn(f"SRLMPCModule: batched {self.solver} solve failed ({err!r}); "
                           "retrying robot by robot", RuntimeWarning, stacklevel=2)
         us, oks = [], []
-        n_u = 2 * self.formulation.horizon
+        n_u = 2 * self.options.horizon
         for i in range(params[0].shape[0]):
             try:
                 u, ok = self._call_layer([p[i:i + 1] for p in params])
@@ -595,12 +599,12 @@ class SRLMPCModule(TensorDictModuleBase):
 
     def _feasible(self, x: _Inputs, u: torch.Tensor) -> torch.Tensor:
         """(b,) whether u satisfies the input and increment bounds within ``_BOUND_TOL``."""
-        lim, T = self.limits, self.formulation.horizon
+        lim, T = self.limits, self.options.horizon
         U = u.detach().reshape(-1, T, 2)
         tol = _BOUND_TOL
         ok = ((U[..., 0] >= lim.v_min_mps - tol) & (U[..., 0] <= lim.v_max_mps + tol)
               & (U[..., 1].abs() <= lim.w_max_radps + tol)).all(-1)
-        if self.formulation.increment_limits:
+        if self.options.increment_limits:
             dU = torch.diff(torch.cat((x.velocity.detach().unsqueeze(1), U), 1), dim=1)
             ok &= ((dU[..., 0].abs() <= lim.dv_max_mps + tol)
                    & (dU[..., 1].abs() <= lim.dw_max_radps + tol)).all(-1)
@@ -608,7 +612,7 @@ class SRLMPCModule(TensorDictModuleBase):
 
     def _admissible(self, x: _Inputs) -> torch.Tensor:
         """(B,) robots whose inputs can be handed to the solver (finite, convex, feasible)."""
-        lim, f = self.limits, self.formulation
+        lim, f = self.limits, self.options
         finite = torch.ones(x.state.shape[0], dtype=torch.bool, device=x.state.device)
         for name in ("state", "velocity", "nominal_states", "nominal_controls", "reference_states",
                      "reference_controls", "params"):
@@ -630,7 +634,7 @@ class SRLMPCModule(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ forward
     def _read(self, td: TensorDictBase) -> tuple[_Inputs, torch.Size]:
-        f = self.formulation
+        f = self.options
         T = f.horizon
         state = td.get(keys.STATE)
         if state.shape[-1:] != (3,):
@@ -691,7 +695,7 @@ class SRLMPCModule(TensorDictModuleBase):
         out_dtype = tensordict.get(keys.STATE).dtype
         out_dtype = out_dtype if out_dtype.is_floating_point else torch.float32
         U, status = self._plan(x, self._inactive(tensordict, lead))
-        T = self.formulation.horizon
+        T = self.options.horizon
         s0 = torch.nan_to_num(x.state, nan=0.0, posinf=0.0, neginf=0.0)
         states = unicycle_rollout(s0, U, self.limits.dt_s)
         action = _clip_controls(U[:, 0], self.limits)
@@ -703,7 +707,7 @@ class SRLMPCModule(TensorDictModuleBase):
 
     def _plan(self, x: _Inputs, inactive: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Planned controls (B, T, 2) float64 and status (B,) int64 for flattened inputs."""
-        T = self.formulation.horizon
+        T = self.options.horizon
         admissible = self._admissible(x)
         solve = admissible & ~inactive
         fallback = brake_controls(x.velocity, self.limits, T)

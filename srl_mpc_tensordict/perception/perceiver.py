@@ -11,9 +11,9 @@ beyond that is computed here, by :class:`Perceiver`:
 - the GSFs against the K closest sensed objects, their static flags, and the policy's
   observation.
 
-The env (``envs/crowd_env.py``) and the TorchRL transform for any other env
-(:class:`~srl_mpc_tensordict.perception.transforms.Perception`) call the same
-:class:`Perceiver`, so both give the same observation of the same world, bit for bit.
+The TorchRL transform :class:`~srl_mpc_tensordict.perception.transforms.Perception` runs it, on
+the project env (``make_env``) and on any other env that writes the raw keys alike, so both give
+the same observation of the same world, bit for bit.
 
 A :class:`Perceiver` keeps per-robot memory between steps: the λ each robot uses (written by its
 controller), its last MPC plan, the robots it has sensed, and the detour's maps. The host calls
@@ -90,7 +90,11 @@ class Perceiver:
                  limits: RobotLimits | None = None, param_space: ParamSpace | None = None,
                  extent_m: tuple[float, float] = (-1.0, 11.0)):
         self.b, self.n = num_envs, n_robots
-        self.formulation = f = formulation or Formulation()
+        formulation = formulation or Formulation()
+        # Each part reads only its own options (``Formulation.stage``).
+        self.options = f = formulation.stage("perception")
+        self.reference_options = formulation.stage("reference")
+        self.detour_options = d = formulation.stage("detour")
         self.limits = limits or RobotLimits()
         self.param_space = param_space or ParamSpace()
         b, n, f64 = num_envs, n_robots, torch.float64
@@ -103,10 +107,10 @@ class Perceiver:
         # a stopped robot does not move, so a robot remembers it once seen).
         self.sensed = torch.zeros(b, n, n, dtype=torch.bool)
         self.seen = torch.zeros(b, n, n, dtype=torch.bool)
-        self.detour = (ParkedDetour(b, n, extent_m=extent_m, margin_m=f.detour_margin_m,
-                                    lookahead_m=f.detour_lookahead_m,
-                                    goal_shift_m=f.detour_goal_shift_m, replan_m=f.detour_replan_m)
-                       if f.detour else None)
+        self.detour = (ParkedDetour(b, n, extent_m=extent_m, margin_m=d.detour_margin_m,
+                                    lookahead_m=d.detour_lookahead_m,
+                                    goal_shift_m=d.detour_goal_shift_m, replan_m=d.detour_replan_m)
+                       if d.detour else None)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
         self.last_gsf = self.last_detour = None
@@ -143,7 +147,7 @@ class Perceiver:
             lo = torch.tensor(self.param_space.low, dtype=torch.float64)
             hi = torch.tensor(self.param_space.high, dtype=torch.float64)
             self.params = torch.where(torch.isfinite(p), p, self.params).clamp(lo, hi)
-        if self.formulation.nominal == "previous_plan":
+        if self.options.nominal == "previous_plan":
             plan = tensordict.get(K.PLAN_CONTROLS, None)
             if plan is None:
                 self.plan_valid[:] = False
@@ -160,13 +164,13 @@ class Perceiver:
     def sense(self, sc: Scene) -> None:
         """Update what each robot senses from the current poses (``geometry/sensing.py``)."""
         radius = sc.footprint.norm(dim=-1).amax(-1)
-        self.sensed = sensed_robots(sc.state[..., :2], radius, self.formulation.sensing_range_m)
+        self.sensed = sensed_robots(sc.state[..., :2], radius, self.options.sensing_range_m)
         self.seen |= self.sensed
 
     def visible(self, n_obstacles: int) -> torch.Tensor | None:
         """``(B, N, N + M)`` bool: the objects each robot may take as GSF neighbours, the robots
         it senses and every obstacle part (the known map); None without a sensing range."""
-        if self.formulation.sensing_range_m is None:
+        if self.options.sensing_range_m is None:
             return None
         return torch.cat([self.sensed, torch.ones(self.b, self.n, n_obstacles, dtype=torch.bool)],
                          -1)
@@ -178,11 +182,11 @@ class Perceiver:
         Returns:
             states ``(B, N, T+1, 3)`` and controls ``(B, N, T, 2)`` (float64).
         """
-        t, dt = self.formulation.horizon, self.limits.dt_s
+        t, dt = self.options.horizon, self.limits.dt_s
         active = ~sc.stopped
         u = torch.where(active[..., None], sc.velocity, torch.zeros_like(sc.velocity))
         u = u[:, :, None].expand(-1, -1, t, -1).clone()
-        if self.formulation.nominal == "previous_plan":
+        if self.options.nominal == "previous_plan":
             shifted = torch.cat([self.plan_u[:, :, 1:], self.plan_u[:, :, -1:]], 2)
             use = (self.plan_valid & active)[..., None, None]
             u = torch.where(use, shifted, u)
@@ -207,7 +211,7 @@ class Perceiver:
         Returns:
             states ``(B, N, T, 3)`` and controls ``(B, N, T, 2)`` (float64).
         """
-        f, lim = self.formulation, self.limits
+        f, lim = self.reference_options, self.limits
         t, dt = f.horizon, lim.dt_s
         pos, th = sc.state[..., :2], sc.state[..., 2]
         if f.reference == "path":
@@ -272,7 +276,7 @@ class Perceiver:
         bool) only those worlds are planned; the others repeat the previous call's answer."""
         stopped = sc.stopped
         pos = sc.state[..., :2]
-        known = None if self.formulation.sensing_range_m is None else self.seen.numpy()
+        known = None if self.detour_options.sensing_range_m is None else self.seen.numpy()
         aim, target, used = self.detour.aim(
             pos.numpy(), sc.goal.numpy(),
             (sc.footprint.norm(dim=-1).amax(-1) + self.params[..., 2]).numpy(),
@@ -299,7 +303,7 @@ class Perceiver:
         """``(B, N)`` 1.0 where a moving robot neighbour (any neighbour, parked robots and obstacle
         parts included, with ``avoid_turn_static``) is within range and in front."""
         b, n = self.b, self.n
-        f = self.formulation
+        f = self.reference_options
         is_robot = (gsf.neighbor >= 0) & (gsf.neighbor < n)
         idx = gsf.neighbor.clamp(0, n - 1)  # (B, N, K)
         moving = ~self.neighbor_stopped(sc, gsf.neighbor)
@@ -321,7 +325,7 @@ class Perceiver:
         """Exact GSFs along the nominal trajectories (``robot_world`` (B, N, T+1, V, 2)); with
         ``worlds`` ((B,) bool) only those worlds are computed and the others repeat the last
         call's features."""
-        f = self.formulation
+        f = self.options
         active = ~sc.stopped
         robot_geoms = None
         if worlds is not None:
@@ -357,7 +361,7 @@ class Perceiver:
             where the key says so).
         """
         n = self.n
-        f = self.formulation
+        f = self.options
         if worlds is not None and (gsf_fn is not None or self.last_gsf is None):
             worlds = None
         if world_v is None:

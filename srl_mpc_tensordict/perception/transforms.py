@@ -13,16 +13,22 @@
 
 :class:`Perception` adds everything the controllers of ``make_controller`` read (SPEC §8.1):
 ``nominal``, ``reference``, ``gsf``, ``observation``, ``mpc_params``, plus ``start``,
-``arrived``, ``collided`` and ``active`` where the env gives none. It runs the same
-:class:`~srl_mpc_tensordict.perception.perceiver.Perceiver` as ``PolygonCrowdEnv``, so on the same
-world it gives the same observation. It computes in float64 from the raw keys and writes the
+``arrived``, ``collided`` and ``active`` where the env gives none. It runs the
+:class:`~srl_mpc_tensordict.perception.perceiver.Perceiver`, exactly as on ``PolygonCrowdEnv``
+(``make_env`` appends this same transform), so on the same world it gives the same observation.
+It computes in float64 from the raw keys and writes the
 raw float keys back as float32, the dtype of the project env's observation: an env that keeps
 float64 raw keys is perceived exactly as the project env perceives its own state.
 
 The transform remembers, per robot, the λ its controller wrote (``mpc_params`` of the step's
 input), the last MPC plan, the robots it has sensed and the detour's maps. A world reset
-(``"_reset"``, or a full reset) forgets that world; a robot reset (``("agents", "_reset")``)
-forgets that robot.
+(``"_reset"``, or a full reset) forgets that world. A robot reset (``("agents", "_reset")``, the
+partial resets of training) forgets the robots the env redrew: those whose state, goal or
+footprint changed (a robot flagged but left in place, e.g. one parked at its goal, is still the
+same robot); the worlds with no redrawn robot repeat the step's shapely and detour results.
+
+``make_env`` builds ``TransformedEnv(PolygonCrowdEnv(...), Compose(Perception(...), ...))``: the
+project env is perceived by this transform too.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
 
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RobotLimits
@@ -75,8 +81,13 @@ class Perception(Transform):
         self.extent_m = extent_m
         self.pad_vertices = int(pad_vertices)
         self.perceiver: Perceiver | None = None
+        # Optional perception model that replaces the exact GSFs (``perturbations.PerceptionNoise``
+        # installs one): a callable (scene, episode (B,), step (B,), visible, formulation,
+        # robot_world (B,N,T+1,V,2), nominal_states (B,N,T+1,3), active (B,N)) -> GSF.
+        self.gsf_model = None
         self._start: torch.Tensor | None = None
         self._obstacle_cache = None  # (vertices, shapely polygons) of the last obstacle parts
+        self._last_raw: tuple[torch.Tensor, ...] | None = None  # (state, goal, footprint) last seen
 
     # ------------------------------------------------------------------ reading the raw keys
     def _raw(self, td: TensorDictBase, key, what: str) -> torch.Tensor:
@@ -130,8 +141,24 @@ class Perception(Transform):
             obstacles = None
         return Scene(state, vel, goal, start, foot, arrived, collided, obstacles, geoms)
 
-    def _write(self, td: TensorDictBase, sc: Scene) -> TensorDictBase:
-        seen = self.perceiver.observe(sc)
+    def _gsf_fn(self, td: TensorDictBase, sc: Scene):
+        model = self.gsf_model
+        if model is None:
+            return None
+        for key in ("episode", "step"):
+            if key not in td.keys():  # noqa: SIM118
+                raise MissingKeyError(f"Perception: the perception model {model!r} needs the "
+                                      f"env's root {key!r} entry (B,) (the noise draws are keyed "
+                                      f"by it)")
+        episode, step = td.get("episode").reshape(-1), td.get("step").reshape(-1)
+        # (visible is read when the perceiver calls the model: after this step's sensing)
+        return lambda rw, nom, active: model(sc, episode, step, self.perceiver.visible(
+            sc.n_obstacles), self.formulation, rw, nom, active)
+
+    def _write(self, td: TensorDictBase, sc: Scene, worlds: torch.Tensor | None = None
+               ) -> TensorDictBase:
+        seen = self.perceiver.observe(sc, None, worlds, self._gsf_fn(td, sc))
+        self._last_raw = (sc.state, sc.goal, sc.footprint)
         f32 = lambda x: x.to(torch.float32)
         agents = td.get(K.AGENTS)
         for name, value in (("state", sc.state), ("velocity", sc.velocity), ("goal", sc.goal),
@@ -142,34 +169,55 @@ class Perception(Transform):
             if name not in agents.keys():  # noqa: SIM118 (a TensorDict has no "in")
                 agents.set(name, value[..., None].clone())
         agents.update(seen)
+        if sc.obstacles is not None:
+            td.set(K.OBSTACLE_VERTICES, f32(sc.obstacles))
         return td
+
+    def _redrawn(self, sc: Scene, robots: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` bool: the robots of ``robots`` whose state, goal or footprint changed since
+        the last observation (all of them when there is none)."""
+        if self._last_raw is None or self._last_raw[2].shape != sc.footprint.shape:
+            return robots.clone()
+        state, goal, foot = self._last_raw
+        same = ((state == sc.state).all(-1) & (goal == sc.goal).all(-1)
+                & (foot == sc.footprint).flatten(2).all(-1))
+        return robots & ~same
 
     # ------------------------------------------------------------------ transform hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
                ) -> TensorDictBase:
-        state = self._raw(tensordict_reset, K.STATE, "(B, N, 3) x, y [m], θ [rad]").to(_F64)
-        b, n = state.shape[:2]
-        worlds = list(range(b))
-        robots = None
+        sc = self._scene(tensordict_reset)
+        b, n = sc.state.shape[:2]
+        keys = set(tensordict.keys(True)) if tensordict is not None else set()
+        if self._start is None or tuple(self._start.shape[:2]) != (b, n):
+            self._perceiver_for(b, n)
+            self._start, self._last_raw = sc.state[..., :2].clone(), None
+            keys = set()
+        if "_reset" in keys or K.RESET not in keys:
+            worlds = (tensordict.get("_reset").reshape(b) if "_reset" in keys
+                      else torch.ones(b, dtype=torch.bool))
+            self._forget(worlds[:, None].expand(b, n), worlds, sc)
+            return self._write(tensordict_reset, self._scene(tensordict_reset))
+        redrawn = self._redrawn(sc, tensordict.get(K.RESET).reshape(b, n).bool())
+        self._forget(redrawn, redrawn.all(1), sc)
+        changed = redrawn.any(1)
+        return self._write(tensordict_reset, self._scene(tensordict_reset), changed)
+
+    def _perceiver_for(self, b: int, n: int) -> None:
         if self.perceiver is None or (self.perceiver.b, self.perceiver.n) != (b, n):
             self.perceiver = Perceiver(b, n, self.formulation, self.limits, self.params,
                                        extent_m=self.extent_m)
-            self._start = state[..., :2].clone()
-        elif tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118
-            worlds = tensordict.get("_reset").reshape(b).nonzero()[:, 0].tolist()
-        elif tensordict is not None and K.RESET in tensordict.keys(True):
-            robots = tensordict.get(K.RESET).reshape(b, n)
-            worlds = (robots.all(1)).nonzero()[:, 0].tolist()
-        self.perceiver.reset_worlds(worlds)
-        for bi in worlds:
-            self._start[bi] = state[bi, :, :2]
-        if robots is not None:
-            for bi, i in robots.nonzero().tolist():
-                if bi not in worlds:
-                    self.perceiver.reset_robot(bi, i)
-                    self._start[bi, i] = state[bi, i, :2]
-            self.perceiver.reset_detour({bi for bi, _ in robots.nonzero().tolist()} - set(worlds))
-        return self._write(tensordict_reset, self._scene(tensordict_reset))
+
+    def _forget(self, robots: torch.Tensor, worlds: torch.Tensor, sc: Scene) -> None:
+        """Forget the worlds ``worlds`` ((B,) bool) and the robots ``robots`` ((B, N) bool) of
+        the other worlds, and restart their reference paths where they stand (when the env
+        writes no ``start``)."""
+        whole = worlds.nonzero()[:, 0].tolist()
+        self.perceiver.reset_worlds(whole)
+        for bi, i in (robots & ~worlds[:, None]).nonzero().tolist():
+            self.perceiver.reset_robot(bi, i)
+        self.perceiver.reset_detour((robots.any(1) & ~worlds).nonzero()[:, 0].tolist())
+        self._start = torch.where(robots[..., None], sc.state[..., :2], self._start)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
               ) -> TensorDictBase:
@@ -186,6 +234,8 @@ class Perception(Transform):
         state = observation_spec[K.STATE]
         foot = observation_spec[K.FOOTPRINT]
         bn = tuple(state.shape[:-1])
+        if len(bn) == 2:  # the perceiver exists as soon as the transform knows (B, N)
+            self._perceiver_for(*bn)
         t, k = self.formulation.horizon, self.formulation.n_neighbors
         v = max(foot.shape[-2], self.pad_vertices)
         n = bn[-1]
@@ -207,9 +257,15 @@ class Perception(Transform):
             neighbor=Bounded(-1, n + m - 1, shape=(*bn, k), dtype=torch.long),
             direction=Bounded(-1.0, 1.0, shape=(*bn, k, t, 2)), distance=u(k, t),
             static=Categorical(2, shape=(*bn, k), dtype=torch.bool), shape=bn)
-        agents["observation"] = Composite({"gsf": u(3, k, t), "self": u(4)}, shape=bn)
+        # (with a device: a device-less Composite cannot hold a key named "self")
+        agents["observation"] = Composite({"gsf": u(3, k, t), "self": u(4)}, shape=bn,
+                                          device=agents.device or torch.device("cpu"))
         agents["mpc_params"] = Bounded(torch.tensor(ps.low).expand(*bn, 3),
                                        torch.tensor(ps.high).expand(*bn, 3), shape=(*bn, 3))
+        if m:
+            spec = observation_spec[K.OBSTACLE_VERTICES]
+            observation_spec[K.OBSTACLE_VERTICES] = Unbounded(shape=spec.shape,
+                                                              dtype=torch.float32)
         return observation_spec
 
     def __repr__(self) -> str:
@@ -217,4 +273,21 @@ class Perception(Transform):
                f"detour={self.formulation.detour}, sensing_range_m={self.formulation.sensing_range_m})"
 
 
-__all__ = ["MissingKeyError", "Perception"]
+def find_perception(env, who: str = "find_perception") -> Perception:
+    """The :class:`Perception` transform of ``env`` (a ``TransformedEnv``, or the transforms'
+    parent env that a transform sees as ``self.parent``); a clear error where it has none."""
+    if env is None:
+        raise RuntimeError(f"{who}: append it to an env (TransformedEnv) before use")
+    transform = getattr(env, "transform", None)
+    stack = list(transform) if isinstance(transform, Compose) else [transform]
+    for t in stack:
+        if isinstance(t, Perception):
+            return t
+    base = getattr(env, "base_env", None)
+    if base is not None and base is not env:
+        return find_perception(base, who)
+    raise RuntimeError(f"{who}: the env has no Perception transform; build it with make_env(...) "
+                       f"or TransformedEnv(env, ctrl.perception())")
+
+
+__all__ = ["MissingKeyError", "Perception", "find_perception"]
