@@ -24,9 +24,12 @@ class UserCrowd(EnvBase):
     """What a user writes: unicycle robots with polygon footprints, raw keys only (state,
     velocity, goal, footprint, arrived, collided), arrival within 0.3 m of the goal."""
 
-    def __init__(self, robots, limits=None, goal_tolerance_m=0.3):
+    def __init__(self, robots, limits=None, goal_tolerance_m=0.3, obstacles=None):
         super().__init__(batch_size=[1])
         self.robots, self.limits, self.tol = robots, limits or RobotLimits(), goal_tolerance_m
+        # Fixed obstacle parts: world-frame convex polygons, (1, M, W, 2).
+        self.obstacles = (None if not obstacles else
+                          torch.tensor(pad_polygons([np.asarray(o, float) for o in obstacles]))[None])
         n = len(robots)
         v = max(len(r["footprint"]) for r in robots)
         bn = (1, n)
@@ -35,6 +38,9 @@ class UserCrowd(EnvBase):
         self.observation_spec = Composite(agents=Composite(
             state=u(3), velocity=u(2), goal=u(2), footprint=u(v, 2), arrived=flag(),
             collided=flag(), shape=bn), shape=(1,))
+        if self.obstacles is not None:
+            self.observation_spec["obstacles"] = Composite(vertices=Unbounded(
+                shape=self.obstacles.shape, dtype=torch.float64), shape=(1,))
         self.action_spec = Composite(agents=Composite(action=Bounded(-2.0, 2.0, shape=(*bn, 2)),
                                                       shape=bn), shape=(1,))
         self.reward_spec = Composite(agents=Composite(reward=Unbounded(shape=(*bn, 1)), shape=bn),
@@ -45,11 +51,14 @@ class UserCrowd(EnvBase):
         self.foot = torch.tensor(pad_polygons([np.asarray(r["footprint"], float) for r in robots]))[None]
 
     def _observation(self):
-        return TensorDict({"agents": TensorDict({
+        out = TensorDict({"agents": TensorDict({
             "state": self.state.clone(), "velocity": self.vel.clone(), "goal": self.goal.clone(),
             "footprint": self.foot.clone(), "arrived": self.arrived[..., None].clone(),
             "collided": torch.zeros_like(self.arrived)[..., None]}, batch_size=[1, len(self.robots)])},
             batch_size=[1])
+        if self.obstacles is not None:
+            out["obstacles"] = TensorDict({"vertices": self.obstacles.clone()}, batch_size=[1])
+        return out
 
     def _reset(self, tensordict=None, **kwargs):
         self.state = torch.tensor([r["start"] for r in self.robots], dtype=torch.float64)[None]
@@ -88,6 +97,13 @@ SWAP = [{"start": [5 + 3 * np.cos(a), 5 + 3 * np.sin(a), a + np.pi],
         for i, a in enumerate(np.arange(4) * np.pi / 2 + 0.3)]
 
 
+# Two robots crossing; a wall part stands across the first one's line beyond the crossing, so
+# its reference detours round an obstacle part.
+CROSS = [{"start": [2.0, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": SQUARE},
+         {"start": [5.0, 2.0, np.pi / 2], "goal": [5.0, 8.0], "footprint": SQUARE}]
+WALL = [[[6.3, 4.6], [6.6, 4.6], [6.6, 5.4], [6.3, 5.4]]]
+
+
 def _run(env, ctrl, steps):
     """Poses (steps+1, N, 3) float64 and the smallest shapely distance between robots."""
     td = env.reset()
@@ -108,19 +124,25 @@ def _run(env, ctrl, steps):
     return torch.stack(poses), gap
 
 
-@pytest.mark.parametrize("world, controller, steps", [(HEAD_ON, "manual_mpc", 140),
-                                                      (HEAD_ON, "srl_mpc", 140),
-                                                      (SWAP, "manual_mpc", 160)])
-def test_user_env_with_perception_matches_the_project_env(world, controller, steps):
+@pytest.mark.parametrize("world, controller, steps, obstacles", [
+    (HEAD_ON, "manual_mpc", 140, None), (HEAD_ON, "srl_mpc", 140, None),
+    (SWAP, "manual_mpc", 160, None), (CROSS, "manual_mpc", 160, WALL)])
+def test_user_env_with_perception_matches_the_project_env(world, controller, steps, obstacles):
     ctrl = make_controller(controller)
-    user = TransformedEnv(UserCrowd(world), ctrl.perception())
-    ours = make_env("custom", robots=world, **ctrl.env_kwargs())
+    user = TransformedEnv(UserCrowd(world, obstacles=obstacles), ctrl.perception())
+    ours = make_env("custom", robots=world, obstacles=obstacles, **ctrl.env_kwargs())
     poses_user, gap_user = _run(user, ctrl, steps)
     poses_ours, gap_ours = _run(ours, ctrl, steps)
     goals = torch.tensor([r["goal"] for r in world], dtype=torch.float64)
     # Every robot arrives (within the 0.3 m tolerance) without touching another (shapely).
     assert ((poses_user[-1, :, :2] - goals).norm(dim=-1) < 0.3).all()
     assert gap_user > 0.0
+    if obstacles:  # nor the wall, round which the first robot went
+        wall = shapely.Polygon(obstacles[0])
+        for pose in poses_user:
+            polys = shapely.polygons(to_world(user.base_env.foot[0], pose).numpy())
+            assert shapely.distance(polys, wall).min() > 0.0
+        assert (poses_user[:, 0, 1] - 5.0).abs().max() > 0.4
     # The same world in the project env: the same trajectories, step for step.
     assert poses_user.shape == poses_ours.shape
     assert torch.equal(poses_user.float(), poses_ours.float())

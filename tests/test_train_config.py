@@ -76,3 +76,19 @@ def test_unknown_sections_and_keys_are_refused(tmp_path):
         _load(bad)
     with pytest.raises(argparse.ArgumentTypeError):
         build_parser()._option_string_actions["--detour"].type("maybe")
+
+
+def test_every_field_is_in_one_section_and_sections_read_back():
+    import dataclasses
+
+    from srl_mpc_tensordict.training.config import SECTIONS, TrainConfig
+
+    names = [f for fs in SECTIONS.values() for f in fs]
+    assert sorted(names) == sorted(f.name for f in dataclasses.fields(TrainConfig))
+    cfg = TrainConfig(lr=1e-4, reward_stall=0.5, formulation="literal", workers=3)
+    assert cfg.section("ppo").lr == 1e-4
+    assert cfg.section("reward").stall == 0.5
+    assert cfg.section("formulation").preset == "literal"
+    assert cfg.section("collector").workers == 3
+    with pytest.raises(ValueError, match="name='optim' is unknown; allowed"):
+        cfg.section("optim")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -230,6 +231,14 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def section(self, name: str) -> types.SimpleNamespace:
+        """One section's values under the section's own keys (``cfg.section("reward").stall``
+        is ``cfg.reward_stall``; sections: :data:`SECTIONS`)."""
+        if name not in SECTIONS:
+            raise ValueError(f"TrainConfig.section: name={name!r} is unknown; allowed: "
+                             f"{list(SECTIONS)}")
+        return types.SimpleNamespace(**flat_to_nested(self.to_dict())[name])
 
     def to_nested(self) -> dict:
         """The config as a nested mapping: sections ppo, collector, task, reward, formulation,
