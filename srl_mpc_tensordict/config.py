@@ -148,6 +148,15 @@ class Formulation:
             neighbours, the guard and the detour read only sensed robots (the detour: the
             stopped robots a robot has sensed so far). Obstacle parts are a known map. None =
             every robot of the world (not a decentralised setting).
+        position_filter: α in (0, 1] of each robot's filter of the positions it senses of other
+            robots, for its GSFs: estimate = α·sensed + (1 − α)·(last estimate moved by the
+            neighbour's sensed motion over the step); a pair not sensed at the last step starts
+            again from the sensed position (1 = off). The neighbour's motion (velocity, heading)
+            is sensed exactly, so with exact positions the estimate is exact and nothing
+            changes; with position noise σ its error is σ·√(α / (2 − α)) (0.28σ at the default
+            0.15, chosen on the validation families). In this project the
+            only position noise is the noise perturbation's, so the filter runs in its model
+            (``perturbations.NeighbourPositionNoise``).
     """
 
     horizon: int = _option(5, ("perception", "reference", "qp"))
@@ -185,6 +194,9 @@ class Formulation:
     guard_noise_k: float = _option(0.0, ("guard",))
     guard_noise_filter: float = _option(1.0, ("guard",))
     sensing_range_m: float | None = _option(SENSING_RANGE_M, ("perception", "detour", "guard"))
+    # A no-op without position noise (bit-identical rollouts), as latency_max_steps is without
+    # latency, so the literal reading (and so a policy file written before it) has it too.
+    position_filter: float = _option(0.15, ("perception",))
 
     def __post_init__(self):
         check_field_types("Formulation", self)
@@ -208,6 +220,9 @@ class Formulation:
                              "in [0, 1.5) rad")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"Formulation: gamma={self.gamma} must be in (0, 1]")
+        if not 0 < self.position_filter <= 1:
+            raise ValueError(f"Formulation: position_filter={self.position_filter} must be in "
+                             "(0, 1] (1 = off)")
         if not 0 < self.guard_noise_filter <= 1:
             raise ValueError(f"Formulation: guard_noise_filter={self.guard_noise_filter} must be "
                              "in (0, 1] (1 = off)")

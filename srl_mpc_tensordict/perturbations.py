@@ -69,6 +69,42 @@ class NeighbourPositionNoise:
     def __init__(self, sigma_m: float, seed: int = 0):
         self.sigma_m = float(sigma_m)
         self.seed = int(seed)
+        # The observers' filter (Formulation.position_filter): per world, the episode and step
+        # of the last call, the pairs sensed then and the estimate's error (B, N, N, 2).
+        self._filter: tuple[torch.Tensor, ...] | None = None
+
+    def filtered_offsets(self, episodes: torch.Tensor, steps: torch.Tensor, n: int, alpha: float,
+                         visible: torch.Tensor | None = None) -> torch.Tensor:
+        """The error ``(B, N, N, 2)`` [m] of each observer's estimate of each robot's position
+        under ``Formulation.position_filter`` α: e_t = α·ε_t + (1 − α)·e_{t−1} (the estimate
+        moves with the neighbour's exactly sensed motion, so only the sensing error is
+        filtered). A world at a new episode or not at the next step of its last call, and a
+        pair not sensed at the last call, start again from e = ε. α = 1 gives ε.
+
+        Args:
+            episodes, steps: ``(B,)`` as for :meth:`offsets`.
+            n: N.
+            alpha: α in (0, 1].
+            visible: ``(B, N, N + M)`` bool of the last sensing, or None (every pair).
+        """
+        eps = self.offsets(episodes, steps, n)
+        if alpha >= 1.0:
+            return eps
+        sensed = (torch.ones(eps.shape[:3], dtype=torch.bool) if visible is None
+                  else visible[..., :n].clone())
+        last = self._filter
+        if last is None or last[3].shape != eps.shape:
+            e = eps
+        else:
+            ep0, st0, sensed0, e0 = last
+            same = ((ep0 == episodes) & (st0 == steps))[:, None, None, None]
+            if bool(same.all()):
+                return e0
+            go_on = ((ep0 == episodes) & (st0 + 1 == steps))[:, None, None] & sensed0
+            e = torch.where(go_on[..., None], alpha * eps + (1.0 - alpha) * e0, eps)
+            e = torch.where(same, e0, e)
+        self._filter = (episodes.clone(), steps.clone(), sensed, e)
+        return e
 
     def offsets(self, episodes: torch.Tensor, steps: torch.Tensor, n: int) -> torch.Tensor:
         """ε ``(B, N, N, 2)`` float64 [m] (observer, observed), zero on the diagonal, for worlds
@@ -91,13 +127,15 @@ class NeighbourPositionNoise:
                 ``"episode"`` and ``"step"`` entries), which key the draws.
             visible: ``(B, N, N + M)`` bool, the objects each robot may take as neighbours, or
                 None (no sensing range).
-            formulation: the controller's formulation (neighbours K, signed overlap).
+            formulation: the perception's options (neighbours K, signed overlap, the
+                position filter α).
             robot_world: ``(B, N, T+1, V, 2)`` exact world vertices along the nominal trajectories.
             nominal_states: ``(B, N, T+1, 3)`` exact nominal states.
             active: ``(B, N)`` bool, robots whose GSFs are computed.
         """
         b, n, t1, v, _ = robot_world.shape
-        eps = self.offsets(episodes, steps, n)  # (B, N_obs, N, 2)
+        eps = self.filtered_offsets(episodes, steps, n, formulation.position_filter,
+                                    visible)  # (B, N_obs, N, 2)
         world = robot_world[:, None] + eps[:, :, :, None, None, :]  # (B, N_obs, N, T+1, V, 2)
         nominal = nominal_states[:, None].repeat(1, n, 1, 1, 1)
         nominal[..., :2] += eps[:, :, :, None, :]

@@ -206,9 +206,15 @@ def test_noise_model_at_zero_sigma_matches_exact_gsf():
     assert torch.allclose(forced[K.GSF_DIRECTION], exact[K.GSF_DIRECTION], atol=1e-5)
 
 
-def test_noise_shifts_observed_distance_by_sigma_independently_per_observer():
+@pytest.mark.parametrize("alpha", [1.0, 0.15])
+def test_noise_shifts_observed_distance_by_sigma_independently_per_observer(alpha):
+    """The sensed distance errs by the neighbour's ε (α = 1, no filter) or by the filtered
+    error, σ √(α / (2 − α)) (the default Formulation.position_filter)."""
+    from srl_mpc_tensordict.config import Formulation
+
     sigma = 0.05
-    env = make_env("custom", robots=FACING, transforms=[PerceptionNoise(sigma, seed=9)])
+    env = make_env("custom", robots=FACING, transforms=[PerceptionNoise(sigma, seed=9)],
+                   formulation=Formulation(position_filter=alpha))
     td = env.reset()
     d = []
     for _ in range(150):
@@ -216,8 +222,9 @@ def test_noise_shifts_observed_distance_by_sigma_independently_per_observer():
         td = step_mdp(env.step(td))
         d.append(td[K.GSF_DISTANCE][0, :, 0, 0].double())
     err = torch.stack(d) - 0.6  # faces 0.6 m apart: d̄ error = x component of the neighbour's ε
+    scale = sigma * (alpha / (2 - alpha)) ** 0.5
     assert err.mean(0).abs().max() < 3 * sigma / 150**0.5 + 1e-3
-    assert torch.allclose(err.std(0), torch.full((2,), sigma, dtype=torch.float64), rtol=0.2)
+    assert torch.allclose(err.std(0), torch.full((2,), scale, dtype=torch.float64), rtol=0.3)
     corr = torch.corrcoef(err.T)[0, 1]
     assert corr.abs() < 0.3
     assert torch.equal(td[K.STATE][0, :, :2], torch.tensor([[1.0, 5.0], [2.0, 5.0]]))
@@ -381,3 +388,43 @@ def test_delay_compensation_uses_only_the_robots_own_queued_commands():
             wrapper._queue = torch.cat([queue[1:], ref[K.ACTION].detach().to(queue.dtype)[None]])
         td = step_mdp(env.step(ref))
     assert guarded > 0  # the guard had decisions to make
+
+
+def test_position_filter_recursion_and_error_scale():
+    """Formulation.position_filter α: e_t = α ε_t + (1 − α) e_{t−1} per observer and neighbour
+    (oracle: the recursion on the raw draws), restarted at a new episode and for pairs not
+    sensed at the last step; its error std is σ √(α / (2 − α))."""
+    sigma, alpha, n = 0.1, 0.3, 3
+    model = NeighbourPositionNoise(sigma, seed=2)
+    ep = torch.tensor([5, 6])
+    raw = [model.offsets(ep, torch.tensor([t, t]), n) for t in range(400)]
+    assert torch.equal(model.filtered_offsets(ep, torch.tensor([0, 0]), n, 1.0), raw[0])
+    e, out = raw[0], [model.filtered_offsets(ep, torch.tensor([0, 0]), n, alpha)]
+    for t in range(1, 400):
+        e = alpha * raw[t] + (1 - alpha) * e
+        out.append(model.filtered_offsets(ep, torch.tensor([t, t]), n, alpha))
+        assert torch.allclose(out[-1], e, atol=1e-12)
+    # the same step again gives the same estimate; a new episode starts from the draw
+    assert torch.equal(model.filtered_offsets(ep, torch.tensor([399, 399]), n, alpha), out[-1])
+    again = model.filtered_offsets(torch.tensor([7, 6]), torch.tensor([0, 400]), n, alpha)
+    assert torch.equal(again[0], model.offsets(torch.tensor([7]), torch.tensor([0]), n)[0])
+    # a pair not sensed at the last call starts again from its draw
+    vis = torch.ones(2, n, n, dtype=torch.bool)
+    vis[1, 0, 2] = False
+    model.filtered_offsets(torch.tensor([7, 6]), torch.tensor([1, 401]), n, alpha, visible=vis)
+    nxt = model.filtered_offsets(torch.tensor([7, 6]), torch.tensor([2, 402]), n, alpha)
+    assert torch.equal(nxt[1, 0, 2], model.offsets(torch.tensor([6]), torch.tensor([402]), n)[0, 0, 2])
+    errs = torch.stack(out[50:])[:, :, ~torch.eye(n, dtype=torch.bool)]  # off-diagonal pairs
+    assert errs.std().item() == pytest.approx(sigma * (alpha / (2 - alpha)) ** 0.5, rel=0.15)
+    assert torch.stack(out)[:, :, torch.arange(n), torch.arange(n)].abs().max() == 0  # own position exact
+
+
+def test_position_filter_needs_noise_to_change_anything():
+    from srl_mpc_tensordict.config import Formulation
+
+    with pytest.raises(ValueError, match="position_filter=0.0 must be in"):
+        Formulation(position_filter=0.0)
+    plain = make_env("nonconvex", n_robots=6, num_envs=2, seed=2).reset()
+    filt = make_env("nonconvex", n_robots=6, num_envs=2, seed=2,
+                    formulation=Formulation(position_filter=0.3)).reset()
+    assert torch.equal(plain[K.GSF_DISTANCE], filt[K.GSF_DISTANCE])

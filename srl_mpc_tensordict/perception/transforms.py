@@ -82,7 +82,7 @@ class Perception(Transform):
         self.pad_vertices = int(pad_vertices)
         self.perceiver: Perceiver | None = None
         # Optional perception model that replaces the exact GSFs (``perturbations.PerceptionNoise``
-        # installs one): a callable (scene, episode (B,), step (B,), visible, formulation,
+        # installs one): a callable (scene, episode (B,), step (B,), visible, PerceptionOptions,
         # robot_world (B,N,T+1,V,2), nominal_states (B,N,T+1,3), active (B,N)) -> GSF.
         self.gsf_model = None
         self._start: torch.Tensor | None = None
@@ -153,7 +153,7 @@ class Perception(Transform):
         episode, step = td.get("episode").reshape(-1), td.get("step").reshape(-1)
         # (visible is read when the perceiver calls the model: after this step's sensing)
         return lambda rw, nom, active: model(sc, episode, step, self.perceiver.visible(
-            sc.n_obstacles), self.formulation, rw, nom, active)
+            sc.n_obstacles), self.perceiver.options, rw, nom, active)
 
     def _write(self, td: TensorDictBase, sc: Scene, worlds: torch.Tensor | None = None
                ) -> TensorDictBase:
