@@ -197,11 +197,16 @@ class Perception(Transform):
             worlds = (tensordict.get("_reset").reshape(b) if "_reset" in keys
                       else torch.ones(b, dtype=torch.bool))
             self._forget(worlds[:, None].expand(b, n), worlds, sc)
-            return self._write(tensordict_reset, self._scene(tensordict_reset))
+            return self._write(tensordict_reset, self._rescene(tensordict_reset, sc))
         redrawn = self._redrawn(sc, tensordict.get(K.RESET).reshape(b, n).bool())
         self._forget(redrawn, redrawn.all(1), sc)
         changed = redrawn.any(1)
-        return self._write(tensordict_reset, self._scene(tensordict_reset), changed)
+        return self._write(tensordict_reset, self._rescene(tensordict_reset, sc), changed)
+
+    def _rescene(self, td: TensorDictBase, sc: Scene) -> Scene:
+        """The scene after a reset: read again only where the env writes no ``start`` (the
+        reference paths of the robots just forgotten begin where they stand now)."""
+        return sc if K.START in td.keys(True) else self._scene(td)
 
     def _perceiver_for(self, b: int, n: int) -> None:
         if self.perceiver is None or (self.perceiver.b, self.perceiver.n) != (b, n):
