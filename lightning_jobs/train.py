@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import shlex
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -212,10 +211,9 @@ def _finish(args, cfg, out, module, client, rid, res, export, last_val, stopped)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     client.log_artifact(rid, str(out / "summary.json"))
     if args.export:
-        src = out / "best_policy.pt" if (out / "best_policy.pt").is_file() else final
-        Path(args.export).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(src, args.export)
-        print(f"exported {src} -> {args.export}")
+        from srl_mpc_tensordict.training.artifacts import copy_export
+
+        copy_export(args.export, out, final)
     print(json.dumps(summary, indent=2))
     module.summary = summary
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import numbers
+from pathlib import Path
 
 from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
 from .modules import baselines
@@ -21,7 +22,7 @@ from .policy import load_srl_mpc
 
 # The built-in controllers (``register_controller`` adds more).
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
-BASELINES = ("orca", "avocado", "vo_polytope")
+BASELINES = ("orca", "avocado", "vo_polytope", "sarl", "rl_rvo")
 CONTROLLERS = MPC_CONTROLLERS + BASELINES
 
 # SPEC §6 / paper Table evaluation_parameters.
@@ -237,6 +238,71 @@ def _vo(name: str, cls_name: str):
 _vo("orca", "OrcaController")
 _vo("avocado", "AvocadoController")
 _vo("vo_polytope", "VOPolytopeController")
+
+
+def read_baseline_checkpoint(name: str, path=None) -> dict:
+    """A learned baseline's policy file (``lightning_jobs/train_baseline.py`` writes them;
+    default: the shipped ``checkpoints/<name>.pt``), refused when missing, foreign or not
+    finite."""
+    import torch
+
+    from .policy import CHECKPOINT_DIR
+
+    path = Path(path) if path is not None else CHECKPOINT_DIR / f"{name}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{name} checkpoint={str(path)!r} does not exist; train one with "
+                                f"`python lightning_jobs/train_baseline.py --algo {name}` or pass "
+                                "checkpoint=<path to its policy.pt>")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise ValueError(f"{name} checkpoint={str(path)!r} is not a readable torch file: "
+                         f"{err}") from err
+    if not isinstance(ckpt, dict) or ckpt.get("algo") != name:
+        got = ckpt.get("algo") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{name} checkpoint={str(path)!r} holds algo={got!r}, not {name!r}")
+    for key, value in ckpt["state_dict"].items():
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise ValueError(f"{name} checkpoint={str(path)!r}: parameter {key!r} has "
+                             f"{int((~torch.isfinite(value)).sum())} values not finite (NaN/inf)")
+    return ckpt
+
+
+# Options a learned baseline's policy file stores (what it was trained to read).
+_STORED = ("sensing_range_m", "max_neighbors", "v_pref", "gamma", "keep")
+
+
+def _learned(name: str, cls_name: str, net_cls):
+    cls = getattr(baselines, cls_name)
+
+    def build(limits, checkpoint=None, **options):
+        ckpt = read_baseline_checkpoint(name, checkpoint)
+        net = net_cls()
+        net.load_state_dict(ckpt["state_dict"])
+        net.eval()
+        # What the policy was trained to read (sensing range, neighbours), unless overridden.
+        stored = {k: v for k, v in ckpt.get("options", {}).items()
+                  if k in inspect.signature(cls.__init__).parameters}
+        given = {k: v for k, v in options.items() if not (k in _STORED and v is None)}
+        module = cls(limits, network=net, **{**stored, **given})
+        # No MPC stage reads the detour: the env need not plan it.
+        return Controller(name, module, formulation=Formulation(detour=False), limits=limits,
+                          roles=("planner",))
+
+    fields = [("checkpoint", object, dataclasses.field(default=None))]
+    for p in inspect.signature(cls.__init__).parameters.values():
+        if p.kind is p.KEYWORD_ONLY and p.name != "network":
+            default = None if p.name in _STORED else p.default  # None = the checkpoint's
+            fields.append((p.name, object, dataclasses.field(default=default)))
+    for p in inspect.signature(baselines.HolonomicBaseline.__init__).parameters.values():
+        if p.kind is p.KEYWORD_ONLY:
+            fields.append((p.name, object, dataclasses.field(default=p.default)))
+    config = dataclasses.make_dataclass(f"{cls.__name__}Config", fields, frozen=True)
+    register_controller(name, mpc=False, config=config)(build)
+
+
+_learned("sarl", "SARLPolicy", lambda: baselines.sarl.SARLValueNetwork())
+_learned("rl_rvo", "RLRVOController", lambda: baselines.rl_rvo.RVOActorCritic())
 
 
 def controller_from_file(path, **overrides):

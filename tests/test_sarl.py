@@ -256,3 +256,27 @@ def test_value_regression_fits_a_fixed_batch():
         opt.step()
         first = first if first is not None else out["loss_value"].item()
     assert out["loss_value"].item() < 0.1 * first
+
+
+def test_no_grad_path_equals_the_autograd_forward():
+    """The lookahead's chunked, refactored inference path (split attention layer, mlp2's last
+    layer after the pooling) gives the plain forward's values, padding and all-padding states
+    included."""
+    torch.manual_seed(0)
+    net = sarl.SARLValueNetwork().double()
+    rows = torch.randn(7, 81, 5, 13, dtype=torch.float64)
+    mask = torch.rand(7, 81, 5) > 0.4
+    mask[0] = False  # no real neighbour at all
+    mask[1, :, 0] = True
+    old = sarl.SARLValueNetwork._CHUNK_ROWS
+    try:
+        sarl.SARLValueNetwork._CHUNK_ROWS = 37 * 5  # chunks that split the states unevenly
+        with torch.no_grad():
+            fast = net(rows, mask)
+    finally:
+        sarl.SARLValueNetwork._CHUNK_ROWS = old
+    with torch.enable_grad():
+        plain = net(rows, mask)
+    assert plain.requires_grad and not fast.requires_grad
+    assert fast.shape == plain.shape == (7, 81, 1)
+    assert torch.allclose(fast, plain.detach(), atol=1e-12, rtol=1e-12)

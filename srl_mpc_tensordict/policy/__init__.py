@@ -38,7 +38,8 @@ LOG_PROB = (K.AGENTS, "delta_params_log_prob")  # (*batch,) log π(Δλ | o)
 VALUE = (K.AGENTS, "state_value")  # (*batch, 1) V(o)
 
 CHECKPOINT_FORMAT = "srl-mpc-policy/1"
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "srl_mpc.pt"
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "srl_mpc.pt"
 
 
 class PolicyNetworks(nn.Module):

@@ -95,3 +95,15 @@ def plot_reactive_pair(trace: dict, path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def copy_export(dest, out: Path, final: Path) -> Path:
+    """``--export``: copy the best validated policy file of ``out`` (else ``final``) to
+    ``dest``; returns the source."""
+    import shutil
+
+    src = out / "best_policy.pt" if (out / "best_policy.pt").is_file() else final
+    Path(dest).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(src, dest)
+    print(f"exported {src} -> {dest}")
+    return src

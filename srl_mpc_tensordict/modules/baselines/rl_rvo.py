@@ -27,6 +27,8 @@ import math
 
 import torch
 
+from .heading import HolonomicBaseline
+
 FEATURES = 8
 
 
@@ -199,3 +201,111 @@ def omni_command(velocity: torch.Tensor, increment: torch.Tensor, training: bool
     reference also rounds to 0.01; we do not. velocity, increment: (..., 2) [m/s]."""
     cmd = velocity + (acceleration if training else 1.0) * increment
     return cmd.clamp(-v_max_mps, v_max_mps)
+
+
+# ---------------------------------------------------------------------------- in our env
+# Keys of RL-RVO's observation (written by :class:`RVOPerception`) and of its policy.
+OWN = ("agents", "rvo", "own")  # (6,) vx, vy, desired vx, vy, θ, r
+FEATURES_KEY = ("agents", "rvo", "features")  # (keep, 8) most urgent neighbours first
+MASK = ("agents", "rvo", "mask")  # (keep,) bool
+EGO = ("agents", "rvo", "ego")  # (5,) x, y, vx, vy, r (world frame; the reward's cones)
+NEIGHBORS = ("agents", "rvo", "neighbors")  # (H, 5) every sensed neighbour, nearest first
+NEIGHBOR_MASK = ("agents", "rvo", "neighbor_mask")  # (H,) bool
+DESIRED = ("agents", "rvo", "desired")  # (2,) desired omni velocity [m/s]
+INCREMENT = ("agents", "rvo", "increment")  # (2,) the actor's sample a
+COMMAND = ("agents", "rvo", "command")  # (2,) the omni command v + c·a [m/s]
+LOG_PROB = ("agents", "rvo", "log_prob")
+VALUE = ("agents", "rvo", "state_value")
+
+# The reference's training reward (``train_process_s1.py``: ``reward_parameter=(3.0, 0.3, 0.0,
+# 6.0, 0.3, 3.0, -0, 0)``): p1..p6 shape the RVO reward, p7 / p8 are the collision / arrival
+# rewards (both 0 there: a collision or an arrival ends the robot's episode).
+REWARD_PARAMETER = (3.0, 0.3, 0.0, 6.0, 0.3, 3.0, 0.0, 0.0)
+
+
+def rvo_inputs(scene, sensing_range_m: float | None, keep: int = 5) -> dict[str, torch.Tensor]:
+    """RL-RVO's inputs for every robot of a :class:`~.heading.Scene`, decentralised (SPEC §9):
+    its neighbours are the robots it senses and the obstacle parts, discs of their circumscribed
+    radius (``sarl.scene_states``, which sorts them nearest first). The features judge the cones
+    for the robot's current omni velocity v·(cos θ, sin θ).
+
+    Returns float64 tensors: ``own`` (E, N, 6) = (vx, vy, desired vx, vy, θ, r), ``features``
+    (E, N, keep, 8) and ``mask`` (E, N, keep) (:func:`most_urgent`), ``ego`` (E, N, 5),
+    ``neighbors`` (E, N, H, 5), ``neighbor_mask`` (E, N, H), ``desired`` (E, N, 2).
+    """
+    from .sarl import scene_states
+
+    ego9, nb, nmask = scene_states(scene, sensing_range_m, None)
+    ego = ego9[..., :5]
+    # The cones are judged for the robot's current omni velocity: the reference's observation
+    # (``ir_gym.observation_reward``) passes the command just taken, which an omni robot moves
+    # at (0 after a reset). With 0 the urgency of a head-on pair would read 0.
+    feats, fmask = most_urgent(rvo_features(ego, nb, ego[..., 2:4])["features"], nmask, keep)
+    desired = torch.from_numpy(scene.pref)
+    own = torch.cat([ego[..., 2:4], desired, ego9[..., 8:9], ego[..., 4:5]], -1)
+    return {"own": own, "features": feats, "mask": fmask, "ego": ego, "neighbors": nb,
+            "neighbor_mask": nmask, "desired": desired}
+
+
+def rvo_reward(ego: torch.Tensor, neighbors: torch.Tensor, neighbor_mask: torch.Tensor,
+               command: torch.Tensor, desired: torch.Tensor, parameter=REWARD_PARAMETER,
+               ctime_threshold: float = 5.0) -> torch.Tensor:
+    """The reference's ``rvo_reward_cal`` for the omni ``command`` (..., 2) [m/s].
+
+    With d = ‖command − desired‖ and t the smallest time to collision over the cones the command
+    lies in (t < ``ctime_threshold``): inside a cone p2 − p3·d/3 − p4·0.2/(t + 0.2), below
+    0.1 s p2 − p1·p4·0.2/(t + 0.2); else p5 − p6·d/3 (SPEC §11 with the training values:
+    0.3 − 1.2/(t + 0.2), 0.3 − 3.6/(t + 0.2), 0.3 − d). The reference rounds to 0.01; we do
+    not. Shapes: ego (..., 5), neighbors (..., H, 5), neighbor_mask (..., H) → (...,).
+    """
+    p1, p2, p3, p4, p5, p6 = parameter[:6]
+    f = rvo_features(ego, neighbors, command, ctime_threshold)
+    inside = f["in_cone"] & neighbor_mask
+    t = torch.where(inside, f["t_col"], torch.full_like(f["t_col"], math.inf)).amin(-1) \
+        if inside.shape[-1] else torch.full(inside.shape[:-1], math.inf, dtype=ego.dtype)
+    d = (command - desired).norm(dim=-1)
+    exp_time = -0.2 / (t + 0.2)
+    vo = torch.where(t < 0.1, p2 + p1 * p4 * exp_time, p2 - p3 * d / 3 + p4 * exp_time)
+    return torch.where(inside.any(-1), vo, p5 - p6 * d / 3)
+
+
+class RLRVOController(HolonomicBaseline):
+    """RL-RVO as a controller: every robot's actor, on what it senses, gives a velocity
+    increment a; the omni command v + ``acceleration``·a (1 at test, the reference's) becomes
+    (v, ω) by the heading controller.
+
+    Args:
+        limits: robot limits. network: an :class:`RVOActorCritic` (default: fresh weights).
+        sensing_range_m: SPEC §9 range [m] (the reference's neighbour region is 4 m; the
+            smaller of the two is ours). keep: neighbours read (5). acceleration: 1 at test.
+        deterministic: the actor's mean (True) or a sample (seeded by ``seed``).
+        **kwargs: :class:`~.heading.HolonomicBaseline` (pref_speed_mps = the desired speed, ...).
+    """
+
+    def __init__(self, limits=None, *, network: RVOActorCritic | None = None,
+                 sensing_range_m: float | None = 3.0, keep: int = 5, acceleration: float = 1.0,
+                 deterministic: bool = True, seed: int = 0, **kwargs):
+        super().__init__(limits, **kwargs)
+        if keep < 1:
+            raise ValueError(f"RLRVOController: keep={keep} must be >= 1")
+        if sensing_range_m is not None and not sensing_range_m > 0:
+            raise ValueError(f"RLRVOController: sensing_range_m={sensing_range_m} must be > 0 "
+                             "or None")
+        self.network = network if network is not None else RVOActorCritic()
+        self.sensing_range_m, self.keep = sensing_range_m, int(keep)
+        self.acceleration, self.deterministic = float(acceleration), bool(deterministic)
+        self._gen = torch.Generator().manual_seed(int(seed))
+
+    def plan(self, scene):
+        x = rvo_inputs(scene, self.sensing_range_m, self.keep)
+        with torch.no_grad():
+            z = self.network.encoder(x["own"].float(), x["features"].float(), x["mask"])
+            mean = torch.tanh(self.network.actor(z))
+            a = mean if self.deterministic else (
+                mean + self.network.log_std.exp() * torch.randn(mean.shape, generator=self._gen))
+        cmd = omni_command(x["own"][..., 0:2], a.double().clamp(-1, 1), training=False,
+                           v_max_mps=self.limits.v_max_mps)
+        if self.acceleration != 1.0:
+            cmd = (x["own"][..., 0:2] + self.acceleration * a.double().clamp(-1, 1)).clamp(
+                -self.limits.v_max_mps, self.limits.v_max_mps)
+        return cmd.numpy()

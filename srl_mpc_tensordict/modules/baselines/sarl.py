@@ -83,6 +83,8 @@ class SARLValueNetwork(nn.Module):
         if mask.shape != rows.shape[:-1]:
             raise ValueError(f"SARLValueNetwork: mask shape {tuple(mask.shape)} must be "
                              f"{tuple(rows.shape[:-1])}")
+        if not torch.is_grad_enabled() and self._plain():
+            return self._infer(rows, mask)
         e = self.mlp1(rows)  # (..., H, 100)
         m = mask.unsqueeze(-1).to(e.dtype)
         count = m.sum(-2, keepdim=True)
@@ -93,6 +95,55 @@ class SARLValueNetwork(nn.Module):
         weights = torch.where(mask, weights, torch.zeros_like(weights))  # all-padding rows: 0
         pooled = (weights.unsqueeze(-1) * self.mlp2(e)).sum(-2)  # (..., 50)
         return self.mlp3(torch.cat([rows[..., 0, :SELF_DIM], pooled], -1))
+
+    def _plain(self) -> bool:
+        """The default layout (the one :meth:`_infer` is written for)."""
+        return (len(self.mlp1) == 4 and len(self.attention) == 5 and len(self.mlp2) == 3)
+
+    # Rows per chunk of the no-grad path: the hidden layers of a chunk stay in the CPU caches.
+    _CHUNK_ROWS = 4096
+
+    def _infer(self, rows: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The same value without autograd, for the lookahead's 81 × robots × worlds states:
+        in chunks that stay in the caches, with in-place ReLUs, the attention's first layer
+        split as W·[e; ē] = W_e·e + W_ē·ē (ē once per state, not per row), that layer and
+        mlp2's first one in one matmul, and mlp2's last (affine) layer applied after the
+        weighted sum (Σ_j w_j (A h_j + b) = A Σ_j w_j h_j + b Σ_j w_j). Equal to
+        :meth:`forward` up to float rounding (``tests/test_sarl.py``)."""
+        import torch.nn.functional as F
+
+        h = rows.shape[-2]
+        batch = rows.shape[:-2]
+        x = rows.reshape(-1, h, ROW_DIM)
+        msk = mask.reshape(-1, h)
+        l1a, l1b = self.mlp1[0], self.mlp1[2]
+        at1, at2, at3 = self.attention[0], self.attention[2], self.attention[4]
+        m2a, m2b = self.mlp2[0], self.mlp2[2]
+        width = l1b.out_features
+        w_e, w_mean = at1.weight[:, :width], at1.weight[:, width:]
+        w_both = torch.cat([w_e, m2a.weight], 0)  # (100 + 100, 100)
+        b_both = torch.cat([at1.bias, m2a.bias])
+        n_att = at1.out_features
+        out = torch.empty(x.shape[0], 1, dtype=rows.dtype)
+        step = max(1, self._CHUNK_ROWS // h)
+        for i in range(0, x.shape[0], step):
+            xc, mc = x[i:i + step], msk[i:i + step]
+            s = xc.shape[0]
+            e = F.linear(F.linear(xc, l1a.weight, l1a.bias).relu_(), l1b.weight, l1b.bias).relu_()
+            m = mc.unsqueeze(-1).to(e.dtype)
+            mean = (e * m).sum(-2) / m.sum(-2).clamp_min(1.0)  # (s, 100)
+            both = F.linear(e, w_both, b_both)  # (s, H, 200)
+            att = both[..., :n_att] + F.linear(mean, w_mean).unsqueeze(-2)
+            scores = F.linear(F.linear(att.relu_(), at2.weight, at2.bias).relu_(), at3.weight,
+                              at3.bias).squeeze(-1)
+            scores = scores.masked_fill(~mc, float("-inf"))
+            weights = torch.softmax(scores, -1)
+            weights = torch.where(mc, weights, torch.zeros_like(weights))
+            hidden = both[..., n_att:].relu_()  # mlp2's hidden layer
+            pooled = F.linear((weights.unsqueeze(-1) * hidden).sum(-2), m2b.weight) + (
+                weights.sum(-1, keepdim=True) * m2b.bias)
+            out[i:i + s] = self.mlp3(torch.cat([xc[:, 0, :SELF_DIM], pooled], -1))
+        return out.reshape(*batch, 1)
 
 
 def rotate(ego: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
