@@ -209,6 +209,13 @@ def main(argv=None):
         run = start_job_run(args.experiment, f"{'+'.join(args.controllers)} {args.scenario}",
                             args.tracking_uri, args)
     t_start = time.time()
+
+    def publish(rows, tail):
+        (out / "results.md").write_text(results_markdown(rows, "Evaluation", command, commit) + tail)
+        write_manifest(out / "manifest.json", command, commit, vars(args), time.time() - t_start)
+        outcome_bars(rows, out / "outcomes.png")
+        success_vs_n(rows, out / "success_vs_n.png")
+
     try:
         cells = [(name, n) for name in args.controllers for n in args.robots]
         done = {}
@@ -253,13 +260,11 @@ def main(argv=None):
                     mlflow.log_artifact(str(g), "lambda" if Path(g).suffix == ".png" else "gifs")
             pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
             write_csv(rows + pending, out / "results.csv", extra=extra)
+            if len(rows) < len(cells):  # a job stopped early still leaves its table so far
+                publish(rows, f"\n{len(rows)} of {len(cells)} cells so far.\n")
         if pool is not None:
             pool.shutdown()
-        (out / "results.md").write_text(results_markdown(rows, "Evaluation", command, commit)
-                                         + f"\nWall time: {time.time() - t_start:.0f} s\n")
-        write_manifest(out / "manifest.json", command, commit, vars(args), time.time() - t_start)
-        outcome_bars(rows, out / "outcomes.png")
-        success_vs_n(rows, out / "success_vs_n.png")
+        publish(rows, f"\nWall time: {time.time() - t_start:.0f} s\n")
         if run is not None:
             import mlflow
 
