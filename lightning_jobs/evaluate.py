@@ -133,6 +133,23 @@ def label(args: dict, name: str) -> str:
     return name + "".join(f"_{k.replace('_', '')}{v:g}" for k, v in lam.items())
 
 
+def _die_with_parent(poll_s: float = 2.0) -> None:
+    """Pool worker initializer: exit when the job that started the worker is gone (killed by
+    SIGTERM or SIGKILL, its pool cannot shut the workers down), so no cell runs on for nobody."""
+    import multiprocessing as mp
+    import os
+    import threading
+
+    parent = mp.parent_process()
+
+    def watch():
+        while parent is not None and parent.is_alive():
+            time.sleep(poll_s)
+        os._exit(143)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def run_cell(args: dict, name: str, n: int):
     """Evaluate one (controller, N) cell; returns (summary, GIF paths). Runs in a worker too."""
     torch.set_num_threads(args["threads"])
@@ -236,7 +253,8 @@ def main(argv=None):
             import concurrent.futures as cf
             import multiprocessing as mp
 
-            pool = cf.ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"))
+            pool = cf.ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"),
+                                          initializer=_die_with_parent)
             futures = {c: pool.submit(run_cell, vars(args), *c) for c in todo}
             results = (done[c] if c in done else futures[c].result() for c in cells)  # in order
         else:

@@ -162,3 +162,37 @@ def test_config_file_sets_options_flags_override_and_a_manifest_is_written(tmp_p
     cfg.write_text("controller: orca\n")
     with pytest.raises(SystemExit, match=r"unknown keys \['controller'\]; known: .*'controllers'"):
         main(["--config", str(cfg)])
+
+
+def test_pool_workers_exit_when_the_job_is_killed(tmp_path, repo_root):
+    """A killed evaluate.py (SIGKILL: no shutdown of its pool) leaves no worker running a cell."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "job.py"
+    script.write_text(
+        "import concurrent.futures as cf, multiprocessing as mp, os, sys, time\n"
+        f"sys.path.insert(0, {str(repo_root / 'lightning_jobs')!r})\n"
+        "from evaluate import _die_with_parent\n"
+        "if __name__ == '__main__':\n"
+        "    pool = cf.ProcessPoolExecutor(1, mp_context=mp.get_context('spawn'),\n"
+        "                                  initializer=_die_with_parent)\n"
+        "    print(pool.submit(os.getpid).result(), flush=True)\n"
+        "    pool.submit(time.sleep, 600)\n"
+        "    time.sleep(600)\n")
+    job = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    worker = int(job.stdout.readline())
+    os.kill(job.pid, signal.SIGKILL)
+    job.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline:
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.5)
+    os.kill(worker, signal.SIGKILL)
+    raise AssertionError(f"worker {worker} outlived its killed job")
