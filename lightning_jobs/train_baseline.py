@@ -1,13 +1,13 @@
 #!/usr/bin/env python
 """Train a learned baseline of the paper (SARL or RL-RVO) in our env (SPEC §11).
 
-    python lightning_jobs/train_baseline.py --algo sarl                    # configs/sarl.yaml
-    python lightning_jobs/train_baseline.py --algo rl_rvo                  # configs/rl_rvo.yaml
+    python lightning_jobs/train_baseline.py --algo sarl                    # configs/baselines/sarl.yaml
+    python lightning_jobs/train_baseline.py --algo rl_rvo                  # configs/baselines/rl_rvo.yaml
     python lightning_jobs/train_baseline.py --algo sarl --rl-episodes 400  # flags override the file
     python lightning_jobs/train_baseline.py --algo sarl --resume           # continue <out-dir>
 
 Every field of the algorithm's config (``SARLTrainConfig`` / ``RLRVOTrainConfig``) is a flag and
-a key of the YAML file (``--config``; default ``configs/<algo>.yaml``). MLflow: ``--tracking-uri`` >
+a key of the YAML file (``--config``; default ``configs/baselines/<algo>.yaml``). MLflow: ``--tracking-uri`` >
 ``$MLFLOW_TRACKING_URI`` > ``sqlite:///mlflow.db``. Outputs under ``--out-dir`` (default
 ``outputs/<algo>``): ``checkpoints/last.ckpt`` (resumable: weights, optimiser, replay buffer,
 counters), ``policy.pt`` (the last weights), ``best_policy.pt`` (the best validation) and
@@ -54,7 +54,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", choices=("sarl", "rl_rvo"), default="sarl")
-    p.add_argument("--config", help="YAML file of the config's fields (default configs/<algo>.yaml)")
+    p.add_argument("--config", help="YAML file of the config's fields (default configs/baselines/<algo>.yaml)")
     p.add_argument("--resume", nargs="?", const="last", default=None,
                    help="resume from a checkpoint (default: <out-dir>/checkpoints/last.ckpt)")
     p.add_argument("--out-dir", default=None, help="outputs (default outputs/<algo>)")
@@ -75,7 +75,7 @@ def config_from(args, cfg_type):
     """The config: defaults < YAML file < flags; unknown YAML keys are refused."""
     import yaml
 
-    path = Path(args.config) if args.config else ROOT / "configs" / f"{args.algo}.yaml"
+    path = Path(args.config) if args.config else ROOT / "configs" / "baselines" / f"{args.algo}.yaml"
     data = {}
     if args.config or path.is_file():
         if not path.is_file():
