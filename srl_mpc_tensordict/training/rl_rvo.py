@@ -50,13 +50,6 @@ from ..modules.baselines.heading import HolonomicBaseline, holonomic_to_unicycle
 from ..seeds import HELD_OUT
 
 
-class _Reader(HolonomicBaseline):
-    """Reads a :class:`~..modules.baselines.heading.Scene` from the env's raw keys."""
-
-    def plan(self, scene):  # pragma: no cover - never planned with
-        raise NotImplementedError
-
-
 class RVOPerception(Transform):
     """RL-RVO's observation and reward as a transform (see the module docstring).
 
@@ -76,11 +69,10 @@ class RVOPerception(Transform):
         if len(self.reward_parameter) != 8:
             raise ValueError(f"RVOPerception: reward_parameter={reward_parameter} must hold 8 "
                              "values (p1..p8)")
-        self.reader = _Reader(limits)
+        self.reader = HolonomicBaseline(limits)  # only its scene() reader is used
 
     def _observe(self, td: TensorDictBase) -> TensorDictBase:
         scene, batch = self.reader.scene(td)
-        self.reader._prev_pos = None  # no reset tracking here: the reader is stateless
         x = R.rvo_inputs(scene, self.sensing_range_m, self.keep)
         for name, key in self._KEYS.items():
             v = x[name]
@@ -135,7 +127,7 @@ class RVOCommand(TensorDictModuleBase):
         own = td.get(R.OWN)
         a = td.get(R.INCREMENT).clamp(-1.0, 1.0).double()
         v = own[..., 0:2].double()
-        cmd = (v + self.acceleration * a).clamp(-self.limits.v_max_mps, self.limits.v_max_mps)
+        cmd = R.omni_command(v, a, acceleration=self.acceleration, v_max_mps=self.limits.v_max_mps)
         state, last = td.get(K.STATE), td.get(K.VELOCITY)
         act = holonomic_to_unicycle(cmd.numpy(), state[..., 2].double().numpy(),
                                     last.double().numpy(), self.limits, self.min_speed_mps,

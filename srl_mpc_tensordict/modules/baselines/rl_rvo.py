@@ -303,9 +303,6 @@ class RLRVOController(HolonomicBaseline):
             mean = torch.tanh(self.network.actor(z))
             a = mean if self.deterministic else (
                 mean + self.network.log_std.exp() * torch.randn(mean.shape, generator=self._gen))
-        cmd = omni_command(x["own"][..., 0:2], a.double().clamp(-1, 1), training=False,
-                           v_max_mps=self.limits.v_max_mps)
-        if self.acceleration != 1.0:
-            cmd = (x["own"][..., 0:2] + self.acceleration * a.double().clamp(-1, 1)).clamp(
-                -self.limits.v_max_mps, self.limits.v_max_mps)
+        cmd = omni_command(x["own"][..., 0:2], a.double().clamp(-1, 1),
+                           acceleration=self.acceleration, v_max_mps=self.limits.v_max_mps)
         return cmd.numpy()
