@@ -177,6 +177,27 @@ def test_a_robot_outside_the_sensing_range_does_not_change_the_action():
     assert torch.equal(policy.last_values[0, 0], before)
 
 
+def test_parked_robots_are_not_looked_ahead_for_and_the_others_keep_their_values():
+    torch.manual_seed(0)
+    policy = sarl.SARLPolicy()
+    _, td = _env_td(n=6, seed=2)
+    scene, _ = policy.scene(td)
+    scene.static[0, [1, 4]] = True  # parked: their velocity and preferred velocity are 0
+    scene.vel[0, [1, 4]] = 0.0
+    policy.plan(scene)
+    # Oracle: the lookahead of every robot, parked ones included, in one call.
+    ego, nb, mask = sarl.scene_states(scene, policy.sensing_range_m, policy.max_neighbors)
+    with torch.no_grad():
+        full = sarl.lookahead(policy.network, ego.float(), nb.float(), mask, policy.actions,
+                              policy.limits.dt_s, policy.gamma)
+    drive = [0, 2, 3, 5]
+    torch.testing.assert_close(policy.last_values[0, drive], full[0, drive], rtol=1e-5,
+                               atol=1e-5)
+    assert torch.equal(policy.last_index[0, drive], full[0, drive].argmax(-1))
+    assert torch.equal(policy.last_values[0, [1, 4]], torch.zeros(2, sarl.N_ACTIONS))
+    assert (policy.last_index[0, [1, 4]] == 0).all()  # stop
+
+
 def test_policy_writes_bounded_actions_and_epsilon_greedy_is_seeded():
     _, td = _env_td(n=5, seed=1)
     greedy = sarl.SARLPolicy()

@@ -332,9 +332,15 @@ class SARLPolicy(HolonomicBaseline):
     def plan(self, scene):
         ego, nb, mask = scene_states(scene, self.sensing_range_m, self.max_neighbors, self.v_pref)
         ego, nb = ego.float(), nb.float()
-        with torch.no_grad():
-            values = lookahead(self.network, ego, nb, mask, self.actions, self.limits.dt_s,
-                               self.gamma)
+        # Only the robots that drive are looked ahead for: a parked or collided robot's action is
+        # zeroed anyway (HolonomicBaseline.forward), and late in a dense episode most robots are
+        # parked. Their values stay 0 (action 0, stop).
+        drive = torch.from_numpy(~scene.static)
+        values = torch.zeros(*ego.shape[:-1], self.actions.shape[0], dtype=ego.dtype)
+        if drive.any():
+            with torch.no_grad():
+                values[drive] = lookahead(self.network, ego[drive], nb[drive], mask[drive],
+                                          self.actions, self.limits.dt_s, self.gamma)
         index = values.argmax(-1)
         if self.epsilon > 0:
             explore = torch.rand(index.shape, generator=self._gen, dtype=torch.float64) < self.epsilon
