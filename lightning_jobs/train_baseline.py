@@ -38,9 +38,13 @@ def _algos():
 
 
 def _flag_type(field):
+    name = str(field.type)
+    if name.endswith(" | None"):  # e.g. int | None: "none" (or "null") is None
+        inner = {"int": int, "float": float, "str": str}.get(name[:-len(" | None")], str)
+        return lambda s: None if s.lower() in ("none", "null") else inner(s)
     t = field.type if isinstance(field.type, type) else {"int": int, "float": float,
                                                           "str": str, "bool": bool}.get(
-        str(field.type), str)
+        name, str)
     if t is bool:
         return lambda s: {"true": True, "false": False}[s.lower()]
     return t

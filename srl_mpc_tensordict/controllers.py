@@ -22,7 +22,7 @@ from .policy import load_srl_mpc
 
 # The built-in controllers (``register_controller`` adds more).
 MPC_CONTROLLERS = ("manual_mpc", "rule_mpc", "dist_mpc", "srl_mpc")
-BASELINES = ("orca", "avocado", "vo_polytope", "sarl", "rl_rvo")
+BASELINES = ("orca", "avocado", "vo_polytope", "sarl", "rl_rvo", "rl_rvo_reference")
 CONTROLLERS = MPC_CONTROLLERS + BASELINES
 
 # SPEC §6 / paper Table evaluation_parameters.
@@ -240,15 +240,15 @@ _vo("avocado", "AvocadoController")
 _vo("vo_polytope", "VOPolytopeController")
 
 
-def read_baseline_checkpoint(name: str, path=None) -> dict:
+def read_baseline_checkpoint(name: str, path=None, file: str | None = None) -> dict:
     """A learned baseline's policy file (``lightning_jobs/train_baseline.py`` writes them;
-    default: the shipped ``checkpoints/<name>.pt``), refused when missing, foreign or not
-    finite."""
+    default: the shipped ``checkpoints/<file>``, ``<name>.pt`` unless given), refused when
+    missing, foreign (its ``algo`` is not ``name``) or not finite."""
     import torch
 
     from .policy import CHECKPOINT_DIR
 
-    path = Path(path) if path is not None else CHECKPOINT_DIR / f"{name}.pt"
+    path = Path(path) if path is not None else CHECKPOINT_DIR / (file or f"{name}.pt")
     if not path.is_file():
         raise FileNotFoundError(f"{name} checkpoint={str(path)!r} does not exist; train one with "
                                 f"`python lightning_jobs/train_baseline.py --algo {name}` or pass "
@@ -268,21 +268,29 @@ def read_baseline_checkpoint(name: str, path=None) -> dict:
     return ckpt
 
 
-# Options a learned baseline's policy file stores (what it was trained to read).
-_STORED = ("sensing_range_m", "max_neighbors", "v_pref", "gamma", "keep")
+# Options a learned baseline's policy file stores (what it was trained to read, and the
+# desired velocity it was trained towards).
+_STORED = ("sensing_range_m", "max_neighbors", "v_pref", "gamma", "keep", "radius_exp_m",
+           "order", "decimals", "pref_speed_mps", "slow_radius_m")
 
 
-def _learned(name: str, cls_name: str, net_cls):
+def _learned(name: str, cls_name: str, net_cls, algo: str | None = None,
+             file: str | None = None):
+    """Register learned baseline ``name``: class ``cls_name`` on a network of ``net_cls``,
+    loading policy files of ``algo`` (default ``name``), by default the shipped
+    ``checkpoints/<file>`` (default ``<name>.pt``)."""
     cls = getattr(baselines, cls_name)
+    algo = algo or name
 
     def build(limits, checkpoint=None, **options):
-        ckpt = read_baseline_checkpoint(name, checkpoint)
+        ckpt = read_baseline_checkpoint(algo, checkpoint, file or f"{name}.pt")
         net = net_cls()
         net.load_state_dict(ckpt["state_dict"])
         net.eval()
         # What the policy was trained to read (sensing range, neighbours), unless overridden.
-        stored = {k: v for k, v in ckpt.get("options", {}).items()
-                  if k in inspect.signature(cls.__init__).parameters}
+        known = {*inspect.signature(cls.__init__).parameters,
+                 *inspect.signature(baselines.HolonomicBaseline.__init__).parameters}
+        stored = {k: v for k, v in ckpt.get("options", {}).items() if k in known}
         given = {k: v for k, v in options.items() if not (k in _STORED and v is None)}
         module = cls(limits, network=net, **{**stored, **given})
         # No MPC stage reads the detour: the env need not plan it.
@@ -296,13 +304,18 @@ def _learned(name: str, cls_name: str, net_cls):
             fields.append((p.name, object, dataclasses.field(default=default)))
     for p in inspect.signature(baselines.HolonomicBaseline.__init__).parameters.values():
         if p.kind is p.KEYWORD_ONLY:
-            fields.append((p.name, object, dataclasses.field(default=p.default)))
+            default = None if p.name in _STORED else p.default  # None = the checkpoint's
+            fields.append((p.name, object, dataclasses.field(default=default)))
     config = dataclasses.make_dataclass(f"{cls.__name__}Config", fields, frozen=True)
     register_controller(name, mpc=False, config=config)(build)
 
 
 _learned("sarl", "SARLPolicy", lambda: baselines.sarl.SARLValueNetwork())
 _learned("rl_rvo", "RLRVOController", lambda: baselines.rl_rvo.RVOActorCritic())
+# The reference's own pre-trained RL-RVO (rl_rvo_nav, MIT), converted by
+# ``lightning_jobs/import_rl_rvo_reference.py``: the policy the paper ran.
+_learned("rl_rvo_reference", "RLRVOController", lambda: baselines.rl_rvo.RVOActorCritic(),
+         algo="rl_rvo")
 
 
 def controller_from_file(path, **overrides):

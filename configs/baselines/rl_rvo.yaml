@@ -5,7 +5,7 @@ stage1_robots: 4
 stage1_frames: 200000   # ours: the reference 500000; our budget
 scenario: random_polygon
 n_robots: 10
-stage2_frames: 1000000  # ours: the reference 10^7; our budget (about half an hour on one core)
+stage2_frames: 3000000  # ours: the reference 10^7; our budget (about 75 min on one core)
 num_envs: 8
 frames_per_batch: 4000
 epochs: 4
@@ -21,6 +21,11 @@ sensing_range_m: 3.0    # SPEC §9 (the reference's neighbour region: 4 m)
 keep: 5
 collision_reward: 0.0
 arrival_reward: 0.0
+radius_exp_m: 0.1       # the reference's observation conventions (rl_rvo.rvo_inputs)
+order: urgent_last
+decimals: 2
+desired_speed_mps: 1.5  # the reference's desired velocity: vel_max straight at the goal
+slow_radius_m: 0.0
 seed: 0
 val_every: 50           # PPO batches
 val_episodes: 16

@@ -8,8 +8,8 @@ v_pref: null
 gamma: null
 epsilon: 0.0
 seed: 0
-pref_speed_mps: 1.0
-slow_radius_m: 1.0
+pref_speed_mps: null    # null = the file's, else 1.0 m/s
+slow_radius_m: null     # null = the file's, else 1.0 m
 min_speed_mps: 0.05
 turn_time_s: 0.2
 reset_jump_m: 1.0

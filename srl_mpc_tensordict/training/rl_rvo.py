@@ -56,24 +56,33 @@ class RVOPerception(Transform):
     Args:
         sensing_range_m, keep: what a robot reads. reward_parameter: the reference's p1..p8.
         limits: robot limits (for the scene reader).
+        radius_exp_m, order, decimals: the observation's conventions (``rl_rvo.rvo_inputs``).
+        pref_speed_mps, slow_radius_m: the desired velocity (``heading.preferred_velocity``).
     """
 
     _KEYS: typing.ClassVar[dict] = {"own": R.OWN, "features": R.FEATURES_KEY, "mask": R.MASK, "ego": R.EGO,
              "neighbors": R.NEIGHBORS, "neighbor_mask": R.NEIGHBOR_MASK, "desired": R.DESIRED}
 
     def __init__(self, sensing_range_m: float | None = 3.0, keep: int = 5,
-                 reward_parameter=R.REWARD_PARAMETER, limits=None):
+                 reward_parameter=R.REWARD_PARAMETER, limits=None, radius_exp_m: float = 0.0,
+                 order: str = "urgent_first", decimals: int | None = None,
+                 pref_speed_mps: float = 1.0, slow_radius_m: float = 1.0):
         super().__init__(in_keys=[], out_keys=list(self._KEYS.values()))
         self.sensing_range_m, self.keep = sensing_range_m, int(keep)
         self.reward_parameter = tuple(float(p) for p in reward_parameter)
         if len(self.reward_parameter) != 8:
             raise ValueError(f"RVOPerception: reward_parameter={reward_parameter} must hold 8 "
                              "values (p1..p8)")
-        self.reader = HolonomicBaseline(limits)  # only its scene() reader is used
+        R.check_observation_options("RVOPerception", radius_exp_m, order, decimals)
+        self.radius_exp_m, self.order, self.decimals = float(radius_exp_m), order, decimals
+        # Only its scene() reader is used (and the desired velocity it writes).
+        self.reader = HolonomicBaseline(limits, pref_speed_mps=pref_speed_mps,
+                                        slow_radius_m=slow_radius_m)
 
     def _observe(self, td: TensorDictBase) -> TensorDictBase:
         scene, batch = self.reader.scene(td)
-        x = R.rvo_inputs(scene, self.sensing_range_m, self.keep)
+        x = R.rvo_inputs(scene, self.sensing_range_m, self.keep, self.radius_exp_m, self.order,
+                         self.decimals)
         for name, key in self._KEYS.items():
             v = x[name]
             v = v if v.dtype == torch.bool else v.float()
@@ -170,6 +179,10 @@ class RLRVOTrainConfig:
         gamma, gae_lambda, clip_epsilon: 0.99, 0.97, 0.2. lr_policy, lr_value: Adam (4e-6 / 5e-5).
         max_grad_norm: gradient clip. acceleration: the training command's c in v + c·a (0.5).
         sensing_range_m, keep: 3 m, 5 neighbours. collision_reward, arrival_reward: p7, p8 (0).
+        radius_exp_m, order, decimals: the observation's conventions (the reference's: 0.1 m,
+            most urgent last, 2 decimals; ``rl_rvo.rvo_inputs``).
+        desired_speed_mps, slow_radius_m: the desired velocity, speed and taper radius (the
+            reference's: 1.5 m/s, no taper).
         seed: training seed (never a held-out family). val_every (batches, 0 = never),
         val_episodes, val_robots, val_seed: validation of the deterministic controller.
     """
@@ -195,6 +208,11 @@ class RLRVOTrainConfig:
     keep: int = 5
     collision_reward: float = 0.0
     arrival_reward: float = 0.0
+    radius_exp_m: float = 0.1
+    order: str = "urgent_last"
+    decimals: int | None = 2
+    desired_speed_mps: float = 1.5
+    slow_radius_m: float = 0.0
     seed: int = 0
     val_every: int = 25
     val_episodes: int = 16
@@ -214,9 +232,13 @@ class RLRVOTrainConfig:
             raise ValueError(f"RLRVOTrainConfig: val_seed={self.val_seed} is the paper or test "
                              "family; validate on 1000 or 2000")
         for name in ("lr_policy", "lr_value", "gamma", "gae_lambda", "clip_epsilon",
-                     "max_grad_norm", "acceleration", "sensing_range_m"):
+                     "max_grad_norm", "acceleration", "sensing_range_m", "desired_speed_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RLRVOTrainConfig: {name}={getattr(self, name)} must be > 0")
+        if not self.slow_radius_m >= 0:
+            raise ValueError(f"RLRVOTrainConfig: slow_radius_m={self.slow_radius_m} must be >= 0")
+        R.check_observation_options("RLRVOTrainConfig", self.radius_exp_m, self.order,
+                                    self.decimals)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -303,7 +325,8 @@ class RLRVOTrainer:
                         mode="training", formulation=form,
                         transforms=[RVOPerception(c.sensing_range_m, c.keep,
                                                   (*R.REWARD_PARAMETER[:6], c.collision_reward,
-                                                   c.arrival_reward), self.limits)])
+                                                   c.arrival_reward), self.limits,
+                                                  **self._observation())])
 
     def _collector_for(self, stage: int):
         from torchrl.collectors import Collector
@@ -392,12 +415,20 @@ class RLRVOTrainer:
         self.generator.set_state(state["generator"])
         self._stage = None  # a new collector on the next round
 
+    def _observation(self) -> dict:
+        """The observation's conventions, as RVOPerception and RLRVOController take them."""
+        c = self.cfg
+        return {"radius_exp_m": c.radius_exp_m, "order": c.order, "decimals": c.decimals,
+                "pref_speed_mps": c.desired_speed_mps, "slow_radius_m": c.slow_radius_m}
+
     def export(self) -> dict:
         return {"algo": "rl_rvo", "state_dict": self.network.state_dict(),
-                "options": {"sensing_range_m": self.cfg.sensing_range_m, "keep": self.cfg.keep},
+                "options": {"sensing_range_m": self.cfg.sensing_range_m, "keep": self.cfg.keep,
+                            **self._observation()},
                 "config": self.cfg.to_dict()}
 
     def controller(self):
         """The current actor as a deterministic controller (shares the weights)."""
         return R.RLRVOController(self.limits, network=self.network,
-                                 sensing_range_m=self.cfg.sensing_range_m, keep=self.cfg.keep)
+                                 sensing_range_m=self.cfg.sensing_range_m, keep=self.cfg.keep,
+                                 **self._observation())

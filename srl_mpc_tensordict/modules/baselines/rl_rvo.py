@@ -223,26 +223,73 @@ VALUE = ("agents", "rvo", "state_value")
 REWARD_PARAMETER = (3.0, 0.3, 0.0, 6.0, 0.3, 3.0, 0.0, 0.0)
 
 
-def rvo_inputs(scene, sensing_range_m: float | None, keep: int = 5) -> dict[str, torch.Tensor]:
+# The order the encoder reads a robot's kept neighbours in: most urgent first (ours, the first
+# policies trained here) or most urgent last (the reference: ``rvo_inter.config_vo_inf`` sorts
+# with ``reverse=True, key=(-urgency, distance)`` and keeps the last ``neighbors_num``).
+ORDERS = ("urgent_first", "urgent_last")
+
+
+def check_observation_options(owner: str, radius_exp_m: float, order: str,
+                              decimals: int | None) -> None:
+    """Refuse observation options outside what :func:`rvo_inputs` allows, naming ``owner``."""
+    if not (isinstance(radius_exp_m, (int, float)) and math.isfinite(radius_exp_m)
+            and radius_exp_m >= 0):
+        raise ValueError(f"{owner}: radius_exp_m={radius_exp_m!r} must be a finite number >= 0")
+    if order not in ORDERS:
+        raise ValueError(f"{owner}: order={order!r} is not allowed; allowed: {list(ORDERS)}")
+    if decimals is not None and (isinstance(decimals, bool) or not isinstance(decimals, int)
+                                 or decimals < 0):
+        raise ValueError(f"{owner}: decimals={decimals!r} must be None or an int >= 0")
+
+
+def urgent_last(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Reverse each robot's real neighbours (the first ``mask.sum()`` rows of
+    :func:`most_urgent`'s output), so the most urgent comes last; padding stays at the end.
+    features (..., K, 8), mask (..., K) bool → (..., K, 8)."""
+    k = features.shape[-2]
+    count = mask.sum(-1, keepdim=True)
+    pos = torch.arange(k).expand_as(mask)
+    idx = torch.where(pos < count, count - 1 - pos, pos)
+    return torch.gather(features, -2, idx[..., None].expand_as(features))
+
+
+def rvo_inputs(scene, sensing_range_m: float | None, keep: int = 5, radius_exp_m: float = 0.0,
+               order: str = "urgent_first", decimals: int | None = None
+               ) -> dict[str, torch.Tensor]:
     """RL-RVO's inputs for every robot of a :class:`~.heading.Scene`, decentralised (SPEC §9):
     its neighbours are the robots it senses and the obstacle parts, discs of their circumscribed
     radius (``sarl.scene_states``, which sorts them nearest first). The features judge the cones
     for the robot's current omni velocity v·(cos θ, sin θ).
 
-    Returns float64 tensors: ``own`` (E, N, 6) = (vx, vy, desired vx, vy, θ, r), ``features``
-    (E, N, keep, 8) and ``mask`` (E, N, keep) (:func:`most_urgent`), ``ego`` (E, N, 5),
-    ``neighbors`` (E, N, H, 5), ``neighbor_mask`` (E, N, H), ``desired`` (E, N, 2).
+    Args:
+        scene: the robots' scene; sensing_range_m [m]; keep: neighbours kept.
+        radius_exp_m: added to the robot's own radius in its observation, its cones and its
+            reward (the reference's ``radius_exp``: 0.1 m in training, 0.2 m in its test world);
+            neighbours keep their plain radius, as there.
+        order: the sequence order of the kept neighbours (:data:`ORDERS`).
+        decimals: round ``own`` and ``features`` to this many decimals (the reference rounds its
+            observation to 2; None = no rounding).
+
+    Returns float64 tensors: ``own`` (E, N, 6) = (vx, vy, desired vx, vy, θ, r + radius_exp),
+    ``features`` (E, N, keep, 8) and ``mask`` (E, N, keep) (:func:`most_urgent`, real
+    neighbours first in ``order``), ``ego`` (E, N, 5), ``neighbors`` (E, N, H, 5),
+    ``neighbor_mask`` (E, N, H), ``desired`` (E, N, 2).
     """
     from .sarl import scene_states
 
     ego9, nb, nmask = scene_states(scene, sensing_range_m, None)
-    ego = ego9[..., :5]
+    ego = ego9[..., :5].clone()
+    ego[..., 4] += radius_exp_m
     # The cones are judged for the robot's current omni velocity: the reference's observation
     # (``ir_gym.observation_reward``) passes the command just taken, which an omni robot moves
     # at (0 after a reset). With 0 the urgency of a head-on pair would read 0.
     feats, fmask = most_urgent(rvo_features(ego, nb, ego[..., 2:4])["features"], nmask, keep)
+    if order == "urgent_last":
+        feats = urgent_last(feats, fmask)
     desired = torch.from_numpy(scene.pref)
     own = torch.cat([ego[..., 2:4], desired, ego9[..., 8:9], ego[..., 4:5]], -1)
+    if decimals is not None:
+        own, feats = own.round(decimals=decimals), feats.round(decimals=decimals)
     return {"own": own, "features": feats, "mask": fmask, "ego": ego, "neighbors": nb,
             "neighbor_mask": nmask, "desired": desired}
 
@@ -278,26 +325,33 @@ class RLRVOController(HolonomicBaseline):
         limits: robot limits. network: an :class:`RVOActorCritic` (default: fresh weights).
         sensing_range_m: SPEC §9 range [m] (the reference's neighbour region is 4 m; the
             smaller of the two is ours). keep: neighbours read (5). acceleration: 1 at test.
+        radius_exp_m, order, decimals: the observation's conventions (:func:`rvo_inputs`); a
+            policy file stores the ones it was trained with.
         deterministic: the actor's mean (True) or a sample (seeded by ``seed``).
         **kwargs: :class:`~.heading.HolonomicBaseline` (pref_speed_mps = the desired speed, ...).
     """
 
     def __init__(self, limits=None, *, network: RVOActorCritic | None = None,
                  sensing_range_m: float | None = 3.0, keep: int = 5, acceleration: float = 1.0,
-                 deterministic: bool = True, seed: int = 0, **kwargs):
+                 radius_exp_m: float = 0.0, order: str = "urgent_first",
+                 decimals: int | None = None, deterministic: bool = True, seed: int = 0,
+                 **kwargs):
         super().__init__(limits, **kwargs)
         if keep < 1:
             raise ValueError(f"RLRVOController: keep={keep} must be >= 1")
         if sensing_range_m is not None and not sensing_range_m > 0:
             raise ValueError(f"RLRVOController: sensing_range_m={sensing_range_m} must be > 0 "
                              "or None")
+        check_observation_options("RLRVOController", radius_exp_m, order, decimals)
         self.network = network if network is not None else RVOActorCritic()
         self.sensing_range_m, self.keep = sensing_range_m, int(keep)
+        self.radius_exp_m, self.order, self.decimals = float(radius_exp_m), order, decimals
         self.acceleration, self.deterministic = float(acceleration), bool(deterministic)
         self._gen = torch.Generator().manual_seed(int(seed))
 
     def plan(self, scene):
-        x = rvo_inputs(scene, self.sensing_range_m, self.keep)
+        x = rvo_inputs(scene, self.sensing_range_m, self.keep, self.radius_exp_m, self.order,
+                       self.decimals)
         with torch.no_grad():
             z = self.network.encoder(x["own"].float(), x["features"].float(), x["mask"])
             mean = torch.tanh(self.network.actor(z))
@@ -306,3 +360,65 @@ class RLRVOController(HolonomicBaseline):
         cmd = omni_command(x["own"][..., 0:2], a.double().clamp(-1, 1),
                            acceleration=self.acceleration, v_max_mps=self.limits.v_max_mps)
         return cmd.numpy()
+
+
+# ------------------------------------------------------------- the reference's trained weights
+# Where the reference's pre-trained policy lives (MIT licence, Ruihua Han 2022): the file is a
+# pickled ``rnn_ac`` module of its own package, read here without that package.
+REFERENCE_URL = ("https://github.com/hanruihua/rl_rvo_nav/raw/main/rl_rvo_nav/pre_trained_model/"
+                 "pre_trained/pre_train.pt")
+# How the reference observes and acts at test (``pre_trained/pre_train.txt``, ``test_world.yaml``,
+# ``policy_test_pre_train.py`` and ir_sim v2.5's ``mobile_robot``): the ego radius grows by the
+# test world's ``radius_exp`` 0.2 m, neighbours most urgent last, the observation rounded to 2
+# decimals, the desired velocity 1.5 m/s (``vel_max``) straight at the goal, the command v + a.
+REFERENCE_OPTIONS = {"keep": 5, "radius_exp_m": 0.2, "order": "urgent_last", "decimals": 2,
+                     "pref_speed_mps": 1.5, "slow_radius_m": 0.0}
+# The reference module's parameter names → ours (its actor and critic share one rnn_reader).
+_REFERENCE_KEYS = (("pi.rnn_reader.rnn_net.", "encoder.gru."), ("pi.rnn_reader.ln.", "encoder.norm."),
+                   ("pi.net_out.", "actor."), ("v.v_net.", "critic."), ("pi.log_std", "log_std"))
+
+
+def reference_state_dict(path) -> dict[str, torch.Tensor]:
+    """The reference's pre-trained ``pre_train.pt`` (:data:`REFERENCE_URL`) as a state dict of
+    :class:`RVOActorCritic`.
+
+    The file pickles the reference's own classes (``project.policy.policy_rnn_ac.rnn_ac`` and
+    its parts). The unpickler here builds them as bare ``nn.Module`` shells, which is all a
+    state dict needs, and refuses any global outside torch's module, tensor and storage types,
+    so the file cannot run code. The architecture is the one :class:`RVOActorCritic` copies; a
+    file with other shapes is refused by ``load_state_dict``.
+    """
+    import pickle
+    import types
+
+    class _Shell(torch.nn.Module):
+        pass
+
+    class _Unpickler(pickle.Unpickler):
+        def find_class(self, module, name):
+            if module.startswith(("project.", "rl_rvo_nav.")):
+                return type(name, (_Shell,), {})
+            allowed = (module.startswith("torch.nn.modules.") or module == "torch._utils"
+                       or (module == "torch" and (name.endswith("Storage") or name == "Size"))
+                       or (module, name) in (("collections", "OrderedDict"),
+                                             ("__builtin__", "set"), ("builtins", "set"),
+                                             ("torch.nn.parameter", "Parameter"),
+                                             ("torch.storage", "UntypedStorage")))
+            if not allowed:
+                raise pickle.UnpicklingError(f"reference_state_dict: {path}: global "
+                                             f"{module}.{name} is not allowed in a policy file")
+            return super().find_class(module, name)
+
+    shim = types.SimpleNamespace(Unpickler=_Unpickler, load=pickle.load, __name__="pickle")
+    module = torch.load(path, map_location="cpu", weights_only=False, pickle_module=shim)
+    if not isinstance(module, torch.nn.Module):
+        raise ValueError(f"reference_state_dict: {path} holds {type(module).__name__}, not the "
+                         "reference's pickled policy module")
+    out = {}
+    for key, value in module.state_dict().items():
+        for theirs, ours in _REFERENCE_KEYS:
+            if key.startswith(theirs):
+                out[ours + key[len(theirs):]] = value.detach().clone()
+    net = RVOActorCritic()
+    net.load_state_dict(out, strict=True)  # refuses a file of another architecture
+    return net.state_dict()
