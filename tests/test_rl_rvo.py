@@ -162,3 +162,137 @@ def test_omni_command_is_the_references_increment_rule():
     a = torch.tensor([[1.0, 0.4], [1.0, -1.0]])
     assert torch.allclose(omni_command(v, a), torch.tensor([[0.7, 0.2], [1.5, -1.5]]))
     assert torch.allclose(omni_command(v, a, training=False), torch.tensor([[1.2, 0.4], [1.5, -1.5]]))
+
+
+def test_urgent_last_is_the_references_sort_and_keep():
+    """The reference's ``config_vo_inf``: ``sort(reverse=True, key=(-urgency, distance))``, then
+    the last ``neighbors_num`` (most urgent last), against most_urgent + urgent_last."""
+    ego, nb, act = _scene(seed=4)
+    out = rl_rvo.rvo_features(torch.tensor(ego), torch.tensor(nb), torch.tensor(act))
+    counts = [7, 6, 5, 3, 1, 0]
+    mask = torch.arange(7) < torch.tensor(counts)[:, None]
+    kept, m = rl_rvo.most_urgent(out["features"], mask, keep=5)
+    ordered = rl_rvo.urgent_last(kept, m)
+    for i, c in enumerate(counts):
+        rows = [out["features"][i, j].tolist() for j in range(c)]
+        rows.sort(reverse=True, key=lambda x: (-x[-1], x[-2]))
+        want = rows[-5:] if len(rows) > 5 else rows
+        if want:
+            assert torch.allclose(ordered[i, :len(want)], torch.tensor(want, dtype=ordered.dtype))
+        assert int(m[i].sum()) == len(want)
+        assert (ordered[i, len(want):] == 0).all()  # padding stays at the end
+
+
+def test_radius_inflation_widens_the_cones_and_is_read_as_the_own_radius():
+    """``radius_exp_m`` against the scalar formulas with the ego radius grown by it (the
+    reference's ``radius_collision``), neighbours keeping theirs; rounding to 2 decimals."""
+    from srl_mpc_tensordict.modules.baselines.heading import HolonomicBaseline, circumradius
+    from srl_mpc_tensordict.envs import make_env
+
+    env = make_env("random_polygon", n_robots=6, num_envs=1, seed=11)
+    scene, _ = HolonomicBaseline().scene(env.reset())
+    scene.vel[0] = np.random.default_rng(0).uniform(-0.5, 0.5, (6, 2))
+    plain = rl_rvo.rvo_inputs(scene, None, keep=5)
+    grown = rl_rvo.rvo_inputs(scene, None, keep=5, radius_exp_m=0.2)
+    rounded = rl_rvo.rvo_inputs(scene, None, keep=5, radius_exp_m=0.2, decimals=2)
+    r = circumradius(scene.footprint)[0]
+    assert torch.allclose(grown["own"][0, :, 5], torch.tensor(r + 0.2))
+    assert torch.allclose(plain["own"][0, :, 5], torch.tensor(r))
+    ego = grown["ego"][0].numpy()
+    for i in range(6):
+        nbs = grown["neighbors"][0, i][grown["neighbor_mask"][0, i]].numpy()
+        rows = sorted((_features_one(ego[i], n, ego[i, 2:4]) for n in nbs),
+                      key=lambda x: (-x[7], x[6]))[:5]
+        assert torch.allclose(grown["features"][0, i, :len(rows)],
+                              torch.tensor(rows, dtype=torch.float64), atol=1e-12)
+    assert torch.equal(rounded["features"], grown["features"].round(decimals=2))
+    assert torch.equal(rounded["own"], grown["own"].round(decimals=2))
+    with pytest.raises(ValueError, match="order='newest' is not allowed"):
+        rl_rvo.RLRVOController(order="newest")
+    with pytest.raises(ValueError, match="radius_exp_m=-0.1"):
+        rl_rvo.RLRVOController(radius_exp_m=-0.1)
+
+
+def _write_reference_like(path, net):
+    """A file as the reference writes it: ``torch.save`` of its own ``rnn_ac`` module (classes
+    of a package we do not have), with the parameter names of its ``policy_rnn_ac.py``."""
+    import sys
+    import types
+
+    from torch import nn
+
+    mod = types.ModuleType("project.policy.policy_rnn_ac")
+    names = ("rnn_ac", "rnn_Reader", "GaussianActor", "Critic")
+    for n in names:
+        setattr(mod, n, type(n, (nn.Module,), {"__module__": mod.__name__}))
+    parents = {n: types.ModuleType(n) for n in ("project", "project.policy")}
+    added = {**parents, mod.__name__: mod}
+    sys.modules.update(added)
+    try:
+        reader = mod.rnn_Reader()
+        reader.rnn_net, reader.ln = net.encoder.gru, net.encoder.norm
+        pi = mod.GaussianActor()
+        pi.rnn_reader = reader
+        pi.net_out = nn.Sequential(*net.actor, nn.Tanh())
+        pi.log_std = net.log_std
+        v = mod.Critic()
+        v.v_net, v.rnn_reader = net.critic, reader
+        ac = mod.rnn_ac()
+        ac.pi, ac.v = pi, v
+        torch.save(ac, path)
+    finally:
+        for n in added:
+            del sys.modules[n]
+
+
+def test_reference_file_converts_without_its_package_and_code_in_it_is_refused(tmp_path):
+    import pickle
+
+    torch.manual_seed(3)
+    net = rl_rvo.RVOActorCritic()
+    _write_reference_like(tmp_path / "pre_train.pt", net)
+    state = rl_rvo.reference_state_dict(tmp_path / "pre_train.pt")
+    assert state.keys() == net.state_dict().keys()
+    assert all(torch.equal(state[k], v) for k, v in net.state_dict().items())
+
+    class Evil:
+        def __reduce__(self):
+            import os
+            return (os.system, ("true",))
+
+    torch.save({"x": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(pickle.UnpicklingError, match="is not allowed in a policy file"):
+        rl_rvo.reference_state_dict(tmp_path / "evil.pt")
+
+
+def test_import_job_writes_a_policy_file_the_reference_controller_loads(tmp_path, repo_root):
+    """The import job's file, loaded by make_controller('rl_rvo_reference'), gives the
+    reference's test-time conventions unless overridden, and its actions are those of an
+    RLRVOController built by hand with the same weights and options."""
+    import importlib.util
+
+    from srl_mpc_tensordict import keys as K
+    from srl_mpc_tensordict.controllers import make_controller
+    from srl_mpc_tensordict.envs import make_env
+
+    torch.manual_seed(5)
+    net = rl_rvo.RVOActorCritic()
+    _write_reference_like(tmp_path / "pre_train.pt", net)
+    spec = importlib.util.spec_from_file_location(
+        "import_rl_rvo_reference", repo_root / "lightning_jobs" / "import_rl_rvo_reference.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    out = job.main(["--source", str(tmp_path / "pre_train.pt"), "--out", str(tmp_path / "r.pt")])
+    ctrl = make_controller("rl_rvo_reference", checkpoint=str(out))
+    m = ctrl.stages()[0][1]
+    assert (m.radius_exp_m, m.order, m.decimals, m.pref_speed_mps, m.slow_radius_m,
+            m.sensing_range_m) == (0.2, "urgent_last", 2, 1.5, 0.0, 3.0)
+    assert make_controller("rl_rvo_reference", checkpoint=str(out), order="urgent_first"
+                           ).stages()[0][1].order == "urgent_first"
+    by_hand = rl_rvo.RLRVOController(network=net.eval(), **rl_rvo.REFERENCE_OPTIONS,
+                                     sensing_range_m=3.0)
+    td = make_env("random_polygon", n_robots=5, num_envs=2, seed=1000).reset()
+    with torch.no_grad():
+        assert torch.equal(ctrl(td.clone()).get(K.ACTION), by_hand(td.clone()).get(K.ACTION))
+    with pytest.raises(FileNotFoundError, match="download it from"):
+        job.main(["--source", str(tmp_path / "missing.pt")])
