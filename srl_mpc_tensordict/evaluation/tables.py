@@ -25,6 +25,8 @@ PAPER = {  # (controller, N) -> (success, collision, timeout) %, paper Tables ba
     ("rule_mpc", 25): (75, 2, 23), ("srl_mpc", 10): (100, 0, 0), ("srl_mpc", 15): (98, 1, 1),
     ("srl_mpc", 20): (93, 6, 1), ("srl_mpc", 25): (92, 6, 2),
 }
+# The paper ran RL-RVO as the reference's pre-trained policy, which rl_rvo_reference loads.
+PAPER.update({("rl_rvo_reference", n): PAPER[("rl_rvo", n)] for n in (10, 15, 20, 25)})
 PAPER_ROBUST = {  # (perturbation, level) -> success %, srl_mpc N = 15
     ("noise", 0.0): 98, ("noise", 0.02): 100, ("noise", 0.05): 83, ("noise", 0.1): 40,
     ("noise", 0.2): 1, ("action_delay", 0): 98, ("action_delay", 1): 99, ("action_delay", 2): 82,
