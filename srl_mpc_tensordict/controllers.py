@@ -112,17 +112,23 @@ class SRLMPCConfig:
     checkpoint: str | None = None
 
 
+def _keyword_fields(cls, default_of, skip=()) -> list:
+    """Dataclass fields for the keyword options of ``cls``'s constructor and of
+    ``HolonomicBaseline``'s (the baselines' common base), each with ``default_of(parameter)``."""
+    fields, seen = [], set(skip)
+    for init in (cls.__init__, baselines.heading.HolonomicBaseline.__init__):
+        for p in inspect.signature(init).parameters.values():
+            if p.kind is p.KEYWORD_ONLY and p.name not in seen:
+                fields.append((p.name, object, dataclasses.field(default=default_of(p))))
+                seen.add(p.name)
+    return fields
+
+
 def _vo_config(name: str, cls) -> type:
     """The config type of a VO baseline: the keyword options of its constructor and of
     ``HolonomicBaseline``'s (their defaults; ``neighbor_dist_m`` = the sensing range)."""
-    HolonomicBaseline = baselines.heading.HolonomicBaseline
-    fields, seen = [], set()
-    for init in (cls.__init__, HolonomicBaseline.__init__):
-        for p in inspect.signature(init).parameters.values():
-            if p.kind is p.KEYWORD_ONLY and p.name not in seen:
-                default = SENSING_RANGE_M if p.name == "neighbor_dist_m" else p.default
-                fields.append((p.name, object, dataclasses.field(default=default)))
-                seen.add(p.name)
+    fields = _keyword_fields(
+        cls, lambda p: SENSING_RANGE_M if p.name == "neighbor_dist_m" else p.default)
     return dataclasses.make_dataclass(f"{cls.__name__}Config", fields, frozen=True)
 
 
@@ -246,7 +252,7 @@ def read_baseline_checkpoint(name: str, path=None, file: str | None = None) -> d
     missing, foreign (its ``algo`` is not ``name``) or not finite."""
     import torch
 
-    from .policy import CHECKPOINT_DIR
+    from .policy import CHECKPOINT_DIR, check_finite
 
     path = Path(path) if path is not None else CHECKPOINT_DIR / (file or f"{name}.pt")
     if not path.is_file():
@@ -261,10 +267,7 @@ def read_baseline_checkpoint(name: str, path=None, file: str | None = None) -> d
     if not isinstance(ckpt, dict) or ckpt.get("algo") != name:
         got = ckpt.get("algo") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{name} checkpoint={str(path)!r} holds algo={got!r}, not {name!r}")
-    for key, value in ckpt["state_dict"].items():
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            raise ValueError(f"{name} checkpoint={str(path)!r}: parameter {key!r} has "
-                             f"{int((~torch.isfinite(value)).sum())} values not finite (NaN/inf)")
+    check_finite(ckpt["state_dict"], f"{name} checkpoint={str(path)!r}")
     return ckpt
 
 
@@ -297,15 +300,9 @@ def _learned(name: str, cls_name: str, net_cls, algo: str | None = None,
         return Controller(name, module, formulation=Formulation(detour=False), limits=limits,
                           roles=("planner",))
 
-    fields = [("checkpoint", object, dataclasses.field(default=None))]
-    for p in inspect.signature(cls.__init__).parameters.values():
-        if p.kind is p.KEYWORD_ONLY and p.name != "network":
-            default = None if p.name in _STORED else p.default  # None = the checkpoint's
-            fields.append((p.name, object, dataclasses.field(default=default)))
-    for p in inspect.signature(baselines.HolonomicBaseline.__init__).parameters.values():
-        if p.kind is p.KEYWORD_ONLY:
-            default = None if p.name in _STORED else p.default  # None = the checkpoint's
-            fields.append((p.name, object, dataclasses.field(default=default)))
+    # None = the value the policy file stores (else the class default).
+    fields = [("checkpoint", object, dataclasses.field(default=None)), *_keyword_fields(
+        cls, lambda p: None if p.name in _STORED else p.default, skip=("network",))]
     config = dataclasses.make_dataclass(f"{cls.__name__}Config", fields, frozen=True)
     register_controller(name, mpc=False, config=config)(build)
 

@@ -177,7 +177,7 @@ def test_baseline_policy_files_are_checked(tmp_path):
     sd["log_std"] = torch.full_like(sd["log_std"], float("nan"))
     bad = tmp_path / "nan.pt"
     torch.save({"algo": "rl_rvo", "state_dict": sd}, bad)
-    with pytest.raises(ValueError, match="'log_std' has 2 values not finite"):
+    with pytest.raises(ValueError, match="'log_std' has 2 of 2 values not finite"):
         make_controller("rl_rvo", checkpoint=str(bad))
     with pytest.raises(FileNotFoundError, match="train_baseline.py --algo sarl"):
         make_controller("sarl", checkpoint=str(tmp_path / "none.pt"))

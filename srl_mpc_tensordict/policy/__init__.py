@@ -178,13 +178,18 @@ def read_policy_checkpoint(path=None) -> dict:
                          "lightning_jobs/train.py --export)")
     # A diverged run can save NaN weights; such a policy would still "drive" (NaN Δλ is clipped
     # away downstream), so refuse it here rather than score it.
-    for name, value in (ckpt.get("state_dict") or {}).items():
+    check_finite(ckpt.get("state_dict") or {}, f"srl_mpc checkpoint={str(path)!r}")
+    return ckpt
+
+
+def check_finite(state_dict: dict, what: str) -> None:
+    """Refuse a state dict with a NaN or inf weight; ``what`` names the file in the error."""
+    for name, value in state_dict.items():
         if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
             bad = int((~torch.isfinite(value)).sum())
-            raise ValueError(f"srl_mpc checkpoint={str(path)!r}: parameter {name!r} has {bad} of "
-                             f"{value.numel()} values not finite (NaN/inf); every weight must be "
-                             "finite (a diverged training run?)")
-    return ckpt
+            raise ValueError(f"{what}: parameter {name!r} has {bad} of {value.numel()} values "
+                             "not finite (NaN/inf); every weight must be finite (a diverged "
+                             "training run?)")
 
 
 def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
