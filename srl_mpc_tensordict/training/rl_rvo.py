@@ -183,6 +183,9 @@ class RLRVOTrainConfig:
             most urgent last, 2 decimals; ``rl_rvo.rvo_inputs``).
         desired_speed_mps, slow_radius_m: the desired velocity, speed and taper radius (the
             reference's: 1.5 m/s, no taper).
+        init_from: a policy file (``make_controller("rl_rvo", checkpoint=...)``'s kind, e.g.
+            the reference's converted ``checkpoints/rl_rvo_reference.pt``) whose weights start
+            the run; None = fresh weights.
         seed: training seed (never a held-out family). val_every (batches, 0 = never),
         val_episodes, val_robots, val_seed: validation of the deterministic controller.
     """
@@ -213,6 +216,7 @@ class RLRVOTrainConfig:
     decimals: int | None = 2
     desired_speed_mps: float = 1.5
     slow_radius_m: float = 0.0
+    init_from: str | None = None
     seed: int = 0
     val_every: int = 25
     val_episodes: int = 16
@@ -272,6 +276,11 @@ class RLRVOTrainer:
         self.cfg = cfg
         self.limits = RobotLimits()
         self.network = R.RVOActorCritic()
+        if cfg.init_from is not None:
+            from ..controllers import read_baseline_checkpoint
+
+            self.network.load_state_dict(read_baseline_checkpoint("rl_rvo", cfg.init_from)
+                                         ["state_dict"])
         obs = [R.OWN, R.FEATURES_KEY, R.MASK]
         loc, scale = ("agents", "rvo", "loc"), ("agents", "rvo", "scale")
         self.actor = ProbabilisticActor(
