@@ -277,16 +277,15 @@ _STORED = ("sensing_range_m", "max_neighbors", "v_pref", "gamma", "keep", "radiu
            "order", "decimals", "pref_speed_mps", "slow_radius_m")
 
 
-def _learned(name: str, cls_name: str, net_cls, algo: str | None = None,
-             file: str | None = None):
+def _learned(name: str, cls_name: str, net_cls, algo: str | None = None):
     """Register learned baseline ``name``: class ``cls_name`` on a network of ``net_cls``,
     loading policy files of ``algo`` (default ``name``), by default the shipped
-    ``checkpoints/<file>`` (default ``<name>.pt``)."""
+    ``checkpoints/<name>.pt``."""
     cls = getattr(baselines, cls_name)
     algo = algo or name
 
     def build(limits, checkpoint=None, **options):
-        ckpt = read_baseline_checkpoint(algo, checkpoint, file or f"{name}.pt")
+        ckpt = read_baseline_checkpoint(algo, checkpoint, f"{name}.pt")
         net = net_cls()
         net.load_state_dict(ckpt["state_dict"])
         net.eval()
