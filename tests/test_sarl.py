@@ -214,6 +214,26 @@ def test_policy_writes_bounded_actions_and_epsilon_greedy_is_seeded():
         sarl.SARLPolicy(epsilon=1.5)
 
 
+def test_epsilon_greedy_is_torchrls_and_leaves_the_global_generator_alone():
+    """TorchRL's QValueModule picks the greedy action and EGreedyModule explores with
+    probability ε, drawn from the policy's own seeded generator, not torch's global one."""
+    from torchrl.modules import EGreedyModule, QValueModule
+
+    _, td = _env_td(n=6, seed=4)
+    greedy = sarl.SARLPolicy(network=sarl.SARLValueNetwork())
+    assert isinstance(greedy._greedy, QValueModule) and isinstance(greedy._explore, EGreedyModule)
+    greedy(td.clone())
+    policy = sarl.SARLPolicy(network=greedy.network, epsilon=0.3, seed=2)
+    state = torch.random.get_rng_state()
+    changed = []
+    for _ in range(40):
+        policy(td.clone())
+        changed.append((policy.last_index != greedy.last_index).float().mean())
+    assert torch.equal(torch.random.get_rng_state(), state)
+    # a random action equals the greedy one 1/81 of the time: P(changed) = 0.3 · 80/81
+    assert abs(float(torch.stack(changed).mean()) - 0.3 * 80 / 81) < 0.06
+
+
 def _transitions(b=8, h=4, seed=0):
     from tensordict import TensorDict
 

@@ -326,6 +326,15 @@ class SARLPolicy(HolonomicBaseline):
         self.v_pref, self.gamma, self.epsilon = float(v_pref), float(gamma), float(epsilon)
         self.actions = action_space(self.v_pref, torch.float32)
         self._gen = torch.Generator().manual_seed(int(seed))
+        # TorchRL's greedy choice over the action values and its ε-greedy exploration (on a
+        # Categorical spec of the 81 actions); ε is set per call from ``epsilon``.
+        from torchrl.data import Categorical
+        from torchrl.modules import EGreedyModule, QValueModule
+
+        self._greedy = QValueModule(action_space="categorical", action_value_key="action_value",
+                                    out_keys=["action", "action_value", "chosen_action_value"])
+        self._explore = EGreedyModule(Categorical(N_ACTIONS), eps_init=1.0, eps_end=1.0,
+                                      annealing_num_steps=1)
         self.last_values: torch.Tensor | None = None
         self.last_index: torch.Tensor | None = None
 
@@ -341,11 +350,20 @@ class SARLPolicy(HolonomicBaseline):
             with torch.no_grad():
                 values[drive] = lookahead(self.network, ego[drive], nb[drive], mask[drive],
                                           self.actions, self.limits.dt_s, self.gamma)
-        index = values.argmax(-1)
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        td = self._greedy(TensorDict({"action_value": values}, batch_size=values.shape[:-1]))
         if self.epsilon > 0:
-            explore = torch.rand(index.shape, generator=self._gen, dtype=torch.float64) < self.epsilon
-            random = torch.randint(0, N_ACTIONS, index.shape, generator=self._gen)
-            index = torch.where(explore, random, index)
+            # EGreedyModule draws from torch's global generator: seed a forked copy of it from
+            # this policy's own generator, so the draws are reproducible and leave the global
+            # stream untouched.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(torch.randint(2**62, (1,), generator=self._gen)))
+                self._explore.eps.fill_(self.epsilon)
+                with set_exploration_type(ExplorationType.RANDOM):
+                    td = self._explore(td)
+        index = td.get("action")
         # A robot at its goal stops (CrowdNav's reach_destination).
         at_goal = torch.hypot(ego[..., 0] - ego[..., 5], ego[..., 1] - ego[..., 6]) < ego[..., 4]
         index = torch.where(at_goal, torch.zeros_like(index), index)
