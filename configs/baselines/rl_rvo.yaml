@@ -24,7 +24,7 @@ arrival_reward: 0.0
 radius_exp_m: 0.1       # the reference's observation conventions (rl_rvo.rvo_inputs)
 order: urgent_last
 decimals: 2
-desired_speed_mps: 1.5  # the reference's desired velocity: vel_max straight at the goal
+pref_speed_mps: 1.5     # the reference's desired velocity: vel_max straight at the goal
 slow_radius_m: 0.0
 seed: 0
 val_every: 50           # PPO batches

@@ -26,7 +26,7 @@ arrival_reward: 0.0
 radius_exp_m: 0.2        # the reference's test-world value, which the controller then reads
 order: urgent_last
 decimals: 2
-desired_speed_mps: 1.5  # the reference's desired velocity: vel_max straight at the goal
+pref_speed_mps: 1.5     # the reference's desired velocity: vel_max straight at the goal
 slow_radius_m: 0.0
 init_from: srl_mpc_tensordict/checkpoints/rl_rvo_reference.pt
 seed: 0

@@ -181,7 +181,7 @@ class RLRVOTrainConfig:
         sensing_range_m, keep: 3 m, 5 neighbours. collision_reward, arrival_reward: p7, p8 (0).
         radius_exp_m, order, decimals: the observation's conventions (the reference's: 0.1 m,
             most urgent last, 2 decimals; ``rl_rvo.rvo_inputs``).
-        desired_speed_mps, slow_radius_m: the desired velocity, speed and taper radius (the
+        pref_speed_mps, slow_radius_m: the desired velocity, speed and taper radius (the
             reference's: 1.5 m/s, no taper).
         init_from: a policy file (``make_controller("rl_rvo", checkpoint=...)``'s kind, e.g.
             the reference's converted ``checkpoints/rl_rvo_reference.pt``) whose weights start
@@ -214,7 +214,7 @@ class RLRVOTrainConfig:
     radius_exp_m: float = 0.1
     order: str = "urgent_last"
     decimals: int | None = 2
-    desired_speed_mps: float = 1.5
+    pref_speed_mps: float = 1.5
     slow_radius_m: float = 0.0
     init_from: str | None = None
     seed: int = 0
@@ -236,7 +236,7 @@ class RLRVOTrainConfig:
             raise ValueError(f"RLRVOTrainConfig: val_seed={self.val_seed} is the paper or test "
                              "family; validate on 1000 or 2000")
         for name in ("lr_policy", "lr_value", "gamma", "gae_lambda", "clip_epsilon",
-                     "max_grad_norm", "acceleration", "sensing_range_m", "desired_speed_mps"):
+                     "max_grad_norm", "acceleration", "sensing_range_m", "pref_speed_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RLRVOTrainConfig: {name}={getattr(self, name)} must be > 0")
         if not self.slow_radius_m >= 0:
@@ -428,7 +428,7 @@ class RLRVOTrainer:
         """The observation's conventions, as RVOPerception and RLRVOController take them."""
         c = self.cfg
         return {"radius_exp_m": c.radius_exp_m, "order": c.order, "decimals": c.decimals,
-                "pref_speed_mps": c.desired_speed_mps, "slow_radius_m": c.slow_radius_m}
+                "pref_speed_mps": c.pref_speed_mps, "slow_radius_m": c.slow_radius_m}
 
     def export(self) -> dict:
         return {"algo": "rl_rvo", "state_dict": self.network.state_dict(),

@@ -27,7 +27,11 @@ from __future__ import annotations
 import math
 
 import torch
+from tensordict import TensorDict
 from torch import nn
+from torchrl.data import Categorical
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import LossModule
 
 from ...geometry.sensing import sensed_robots
@@ -328,9 +332,6 @@ class SARLPolicy(HolonomicBaseline):
         self._gen = torch.Generator().manual_seed(int(seed))
         # TorchRL's greedy choice over the action values and its ε-greedy exploration (on a
         # Categorical spec of the 81 actions); ε is set per call from ``epsilon``.
-        from torchrl.data import Categorical
-        from torchrl.modules import EGreedyModule, QValueModule
-
         self._greedy = QValueModule(action_space="categorical", action_value_key="action_value",
                                     out_keys=["action", "action_value", "chosen_action_value"])
         self._explore = EGreedyModule(Categorical(N_ACTIONS), eps_init=1.0, eps_end=1.0,
@@ -350,9 +351,6 @@ class SARLPolicy(HolonomicBaseline):
             with torch.no_grad():
                 values[drive] = lookahead(self.network, ego[drive], nb[drive], mask[drive],
                                           self.actions, self.limits.dt_s, self.gamma)
-        from tensordict import TensorDict
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
         td = self._greedy(TensorDict({"action_value": values}, batch_size=values.shape[:-1]))
         if self.epsilon > 0:
             # EGreedyModule draws from torch's global generator: seed a forked copy of it from
@@ -419,8 +417,6 @@ class SARLValueLoss(LossModule):
         self._value_estimator = TD0Estimator(gamma=self.discount, value_network=self.value_network)
 
     def forward(self, tensordict):
-        from tensordict import TensorDict
-
         td = tensordict.clone(False)
         target = self._value_estimator.value_estimate(
             td, target_params=self.target_value_network_params).detach()
