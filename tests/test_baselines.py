@@ -21,6 +21,9 @@ from srl_mpc_tensordict.modules.baselines import (
     orca_velocities,
     polygon_vo,
 )
+import srl_mpc_tensordict.modules.baselines.vo_polytope as vp
+from srl_mpc_tensordict.envs import make_env
+from srl_mpc_tensordict.modules.baselines.heading import circumradius
 from srl_mpc_tensordict.modules.baselines.vo_polytope import extend_polygons, in_vo
 
 pyrvo = pytest.importorskip("pyrvo")
@@ -475,3 +478,84 @@ def test_vo_polytope_falls_back_to_time_to_collision_penalty(monkeypatch):
     action = VOPolytopeController()(td).get(K.ACTION)[0].numpy()
     assert calls and np.isfinite(action).all()
     assert abs(action[0, 0] - 0.5) <= 0.2 + 1e-6
+
+
+def _dense_plan_env(self, scene, e):
+    """The all-pairs VO-polytope choice (every ego × every neighbour computed, the far ones
+    masked afterwards): the reference the near-pairs implementation must equal bit for bit."""
+    n = scene.pos.shape[1]
+    parts = scene.obstacles[e]
+    m = parts.shape[0]
+    v = max(scene.world.shape[-2], parts.shape[-2] if m else 0)
+    polys = vp._pad_vertices(scene.world[e], v)
+    centers = scene.pos[e]
+    radius = circumradius(scene.footprint[e])
+    if m:
+        part_c = parts.mean(-2)
+        part_r = np.linalg.norm(parts - part_c[:, None, :], axis=-1).max(-1)
+        polys = np.concatenate([polys, vp._pad_vertices(parts, v)])
+        centers = np.concatenate([centers, part_c])
+        radius = np.concatenate([radius, part_r])
+    polys = vp.extend_polygons(polys, self.margin_m)
+    vel = np.concatenate([scene.vel[e], np.zeros((m, 2))])
+    static = np.concatenate([scene.static[e], np.ones(m, dtype=bool)])
+    gap = np.linalg.norm(centers[None, :] - scene.pos[e][:, None], axis=-1)
+    gap = gap - radius[None, :] - radius[:n, None]
+    near = gap < self.neighbor_dist_m
+    near[np.arange(n), np.arange(n)] = False
+    near &= ~static[:n, None]
+    vo = vp.polygon_vo(polys[:n, None], polys[None, :])  # (N, K)
+    mutual = self.reciprocal & ~static  # (K,)
+    apex = np.where(mutual[None, :, None], 0.5 * (vel[:n, None] + vel[None, :]), vel[None, :])
+    samples = scene.vel[e][:, None, :] + self.offsets[None]  # (N, S, 2)
+    fast = np.linalg.norm(samples, axis=-1) > self.max_speed_mps + 1e-9
+    vo_s = {k: val[:, None] for k, val in vo.items()}  # (N, 1, K, ...)
+    inside = vp.in_vo(samples[:, :, None, :] - apex[:, None], vo_s) & near[:, None, :]
+    free = ~inside.any(-1) & ~fast
+    cost = np.linalg.norm(samples - scene.pref[e][:, None], axis=-1)
+    chosen = np.zeros((n, 2))
+    has_free = free.any(-1)
+    best_free = np.argmin(np.where(free, cost, np.inf), -1)
+    chosen[has_free] = samples[has_free, best_free[has_free]]
+    stuck = np.flatnonzero(~has_free & ~static[:n])
+    if stuck.size:
+        # Effective relative velocity: RVO assumes the neighbour makes the mirrored change.
+        s = samples[stuck][:, :, None, :]
+        w = np.where(
+            mutual[None, None, :, None],
+            2.0 * s - vel[stuck, None, None] - vel[None, None],
+            s - vel,
+        )
+        vo_k = {k: val[stuck][:, None] for k, val in vo.items()}
+        tc = np.where(near[stuck][:, None, :], vp.time_to_collision(w, vo_k), np.inf).min(-1)
+        # t_c = 0 (moving deeper into a contact) still ranks samples by the second term.
+        penalty = self.penalty_weight / np.maximum(tc, 1e-6) + cost[stuck]
+        penalty = np.where(fast[stuck], np.inf, penalty)
+        chosen[stuck] = samples[stuck, np.argmin(penalty, -1)]
+    return chosen
+
+
+@pytest.mark.parametrize("scenario, n", [("random_polygon", 25), ("nonconvex", 12)])
+def test_vo_polytope_near_pairs_equal_the_dense_all_pairs_choice(monkeypatch, scenario, n):
+    # A dense crowd and the scenario with obstacle parts, 40 steps: at every step and world the
+    # near-pairs choice equals the all-pairs reference exactly, the stuck fallback included.
+    fast = vp.VOPolytopeController._plan_env
+    seen = {"steps": 0, "stuck": 0}
+
+    def both(self, scene, e):
+        got = fast(self, scene, e)
+        want = _dense_plan_env(self, scene, e)
+        assert np.array_equal(got, want), np.abs(got - want).max()
+        seen["steps"] += 1
+        return got
+
+    real_ttc = vp.time_to_collision
+    monkeypatch.setattr(vp, "time_to_collision",
+                        lambda w, vo: seen.__setitem__("stuck", seen["stuck"] + 1) or real_ttc(w, vo))
+    monkeypatch.setattr(vp.VOPolytopeController, "_plan_env", both)
+    ctrl = VOPolytopeController()
+    env = make_env(scenario, n_robots=n, num_envs=2, seed=1000)
+    td = env.reset()
+    for _ in range(40):
+        td = env.step(ctrl(td))["next"]
+    assert seen["steps"] == 80 and seen["stuck"] > 0

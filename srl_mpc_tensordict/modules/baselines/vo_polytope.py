@@ -232,14 +232,20 @@ class VOPolytopeController(HolonomicBaseline):
         near = gap < self.neighbor_dist_m
         near[np.arange(n), np.arange(n)] = False
         near &= ~static[:n, None]
-        vo = polygon_vo(polys[:n, None], polys[None, :])  # (N, K)
+        # Only the near pairs are computed: every quantity below is per pair and every other
+        # pair is masked out, so this is the dense all-pairs answer at a fraction of its cost
+        # (``tests/test_baselines.py`` checks it against the dense reference).
+        ego_i, nb_k = np.nonzero(near)  # (P,) pairs, sorted by ego
+        vo = polygon_vo(polys[ego_i], polys[nb_k])  # (P, ...)
         mutual = self.reciprocal & ~static  # (K,)
-        apex = np.where(mutual[None, :, None], 0.5 * (vel[:n, None] + vel[None, :]), vel[None, :])
+        apex = np.where(mutual[nb_k, None], 0.5 * (vel[ego_i] + vel[nb_k]), vel[nb_k])  # (P, 2)
         samples = scene.vel[e][:, None, :] + self.offsets[None]  # (N, S, 2)
         fast = np.linalg.norm(samples, axis=-1) > self.max_speed_mps + 1e-9
-        vo_s = {k: val[:, None] for k, val in vo.items()}  # (N, 1, K, ...)
-        inside = in_vo(samples[:, :, None, :] - apex[:, None], vo_s) & near[:, None, :]
-        free = ~inside.any(-1) & ~fast
+        vo_s = {k: val[:, None] for k, val in vo.items()}  # (P, 1, ...)
+        inside = in_vo(samples[ego_i] - apex[:, None], vo_s)  # (P, S)
+        hit = np.zeros(samples.shape[:2], dtype=np.int64)
+        np.add.at(hit, ego_i, inside)
+        free = (hit == 0) & ~fast
         cost = np.linalg.norm(samples - scene.pref[e][:, None], axis=-1)
         chosen = np.zeros((n, 2))
         has_free = free.any(-1)
@@ -248,14 +254,15 @@ class VOPolytopeController(HolonomicBaseline):
         stuck = np.flatnonzero(~has_free & ~static[:n])
         if stuck.size:
             # Effective relative velocity: RVO assumes the neighbour makes the mirrored change.
-            s = samples[stuck][:, :, None, :]
-            w = np.where(
-                mutual[None, None, :, None],
-                2.0 * s - vel[stuck, None, None] - vel[None, None],
-                s - vel,
-            )
-            vo_k = {k: val[stuck][:, None] for k, val in vo.items()}
-            tc = np.where(near[stuck][:, None, :], time_to_collision(w, vo_k), np.inf).min(-1)
+            pairs = np.flatnonzero(np.isin(ego_i, stuck))
+            s = samples[ego_i[pairs]]  # (Q, S, 2)
+            k = nb_k[pairs]
+            w = np.where(mutual[k, None, None], 2.0 * s - vel[ego_i[pairs], None] - vel[k, None],
+                         s - vel[k, None])
+            vo_k = {key: val[pairs][:, None] for key, val in vo.items()}
+            tc = np.full(samples.shape[:2], np.inf)
+            np.minimum.at(tc, ego_i[pairs], time_to_collision(w, vo_k))
+            tc = tc[stuck]
             # t_c = 0 (moving deeper into a contact) still ranks samples by the second term.
             penalty = self.penalty_weight / np.maximum(tc, 1e-6) + cost[stuck]
             penalty = np.where(fast[stuck], np.inf, penalty)
