@@ -11,8 +11,10 @@ import shapely
 import torch
 from tensordict import TensorDict
 
+import srl_mpc_tensordict.modules.baselines.vo_polytope as vp
 from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.config import RobotLimits
+from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.modules.baselines import (
     AvocadoController,
     OrcaController,
@@ -21,8 +23,6 @@ from srl_mpc_tensordict.modules.baselines import (
     orca_velocities,
     polygon_vo,
 )
-import srl_mpc_tensordict.modules.baselines.vo_polytope as vp
-from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.modules.baselines.heading import circumradius
 from srl_mpc_tensordict.modules.baselines.vo_polytope import extend_polygons, in_vo
 
