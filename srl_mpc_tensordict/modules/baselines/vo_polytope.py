@@ -79,7 +79,7 @@ def polygon_vo(ego: np.ndarray, other: np.ndarray) -> dict[str, np.ndarray]:
         ``b_max``, ``axis_valid`` for :func:`time_to_collision`.
     """
     d = other[..., None, :, :] - ego[..., :, None, :]  # (..., V, W, 2) q_b − p_a
-    d = d.reshape(*d.shape[:-3], -1, 2)
+    d = d.reshape(*d.shape[:-3], d.shape[-3] * d.shape[-2], 2)
     mean = d.mean(-2)
     center = np.arctan2(mean[..., 1], mean[..., 0])
     rel = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - center[..., None])
@@ -158,6 +158,17 @@ def _pad_vertices(verts: np.ndarray, v: int) -> np.ndarray:
         return verts
     pad = np.repeat(verts[..., -1:, :], v - verts.shape[-2], axis=-2)
     return np.concatenate([verts, pad], -2)
+
+
+def _per_ego(ufunc, values: np.ndarray, ego: np.ndarray, n: int, empty) -> np.ndarray:
+    """(n, ...) ``ufunc`` reduction of the pair rows ``values`` (P, ...) per ego robot, ``ego``
+    (P,) sorted; ``empty`` for robots with no pair."""
+    out = np.full((n, *values.shape[1:]), empty, dtype=values.dtype)
+    counts = np.bincount(ego, minlength=n)
+    has = counts > 0
+    if has.any():
+        out[has] = ufunc.reduceat(values, (np.cumsum(counts) - counts)[has], axis=0)
+    return out
 
 
 class VOPolytopeController(HolonomicBaseline):
@@ -243,9 +254,7 @@ class VOPolytopeController(HolonomicBaseline):
         fast = np.linalg.norm(samples, axis=-1) > self.max_speed_mps + 1e-9
         vo_s = {k: val[:, None] for k, val in vo.items()}  # (P, 1, ...)
         inside = in_vo(samples[ego_i] - apex[:, None], vo_s)  # (P, S)
-        hit = np.zeros(samples.shape[:2], dtype=np.int64)
-        np.add.at(hit, ego_i, inside)
-        free = (hit == 0) & ~fast
+        free = ~_per_ego(np.logical_or, inside, ego_i, n, False) & ~fast
         cost = np.linalg.norm(samples - scene.pref[e][:, None], axis=-1)
         chosen = np.zeros((n, 2))
         has_free = free.any(-1)
@@ -260,9 +269,7 @@ class VOPolytopeController(HolonomicBaseline):
             w = np.where(mutual[k, None, None], 2.0 * s - vel[ego_i[pairs], None] - vel[k, None],
                          s - vel[k, None])
             vo_k = {key: val[pairs][:, None] for key, val in vo.items()}
-            tc = np.full(samples.shape[:2], np.inf)
-            np.minimum.at(tc, ego_i[pairs], time_to_collision(w, vo_k))
-            tc = tc[stuck]
+            tc = _per_ego(np.minimum, time_to_collision(w, vo_k), ego_i[pairs], n, np.inf)[stuck]
             # t_c = 0 (moving deeper into a contact) still ranks samples by the second term.
             penalty = self.penalty_weight / np.maximum(tc, 1e-6) + cost[stuck]
             penalty = np.where(fast[stuck], np.inf, penalty)
