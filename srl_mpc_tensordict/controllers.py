@@ -16,7 +16,7 @@ from .config import SENSING_RANGE_M, Formulation, ParamSpace, RobotLimits
 from .modules import baselines
 from .modules.guard import BrakeGuard
 from .modules.mpc import SRLMPCModule
-from .modules.params import ConstantParams, StuckRuleParams
+from .modules.params import ConstantParams, StallSwitch, StuckRuleParams
 from .modules.stack import Controller, controller_stack, mpc_stages  # noqa: F401 (public)
 from .policy import load_srl_mpc
 
@@ -107,9 +107,16 @@ class RuleMPCConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SRLMPCConfig:
-    """``srl_mpc``: the policy file (None = the shipped one)."""
+    """``srl_mpc``: the policy file (None = the shipped one), and rule_mpc's stuck switch behind
+    the learned λ (``modules.params.StallSwitch``; off by default): a robot slower than
+    ``stall_speed_mps`` for ``stall_patience`` steps uses ``stall_lambda`` for ``stall_hold``."""
 
     checkpoint: str | None = None
+    stall_switch: bool = False
+    stall_lambda: tuple = RULE_SWITCHED_PARAMS
+    stall_patience: int = 10
+    stall_hold: int = 10
+    stall_speed_mps: float = 0.05
 
 
 def _keyword_fields(cls, default_of, skip=()) -> list:
@@ -222,11 +229,23 @@ def _dist_mpc(formulation, f_fields, limits, mpc_kw, **options):
 
 
 @register_controller("srl_mpc", mpc=True, config=SRLMPCConfig)
-def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, **options):
+def _srl_mpc(formulation, f_fields, limits, mpc_kw, checkpoint=None, stall_switch=False,
+             stall_lambda=RULE_SWITCHED_PARAMS, stall_patience=10, stall_hold=10,
+             stall_speed_mps=0.05, **options):
 
     _no_options("srl_mpc", options)
+    stages = ()
+    if stall_switch:
+        if isinstance(stall_lambda, str) or len(stall_lambda) != 3:
+            raise ValueError(f"make_controller('srl_mpc'): stall_lambda={stall_lambda!r} must be "
+                             "(w_p, w_u, d_safe)")
+        _check_lambda("srl_mpc", dict(zip(("w_p", "w_u", "d_safe"), stall_lambda)))
+        lam = tuple(float(x) for x in stall_lambda)
+        stages = (StallSwitch(lam, patience=stall_patience, hold=stall_hold,
+                              speed_threshold_mps=stall_speed_mps),)
     # formulation None = the one stored in the checkpoint (what the policy was trained with).
-    return load_srl_mpc(checkpoint, formulation=formulation, limits=limits, **mpc_kw, **f_fields)
+    return load_srl_mpc(checkpoint, formulation=formulation, limits=limits, lambda_stages=stages,
+                        **mpc_kw, **f_fields)
 
 
 def _vo(name: str, cls_name: str):

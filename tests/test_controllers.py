@@ -31,7 +31,9 @@ def test_each_controller_file_holds_its_config_types_defaults(name, repo_root):
     path = repo_root / "configs" / "controllers" / f"{name}.yaml"
     data = yaml.safe_load(path.read_text())
     defaults = {f.name: f.default for f in dataclasses.fields(controller_config(name))}
-    assert {k: v for k, v in data.items() if k not in ("controller", "formulation")} == defaults
+    # YAML has no tuples: a tuple default is written as a list.
+    assert {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+            if k not in ("controller", "formulation")} == defaults
     from_file = controller_from_file(path)
     assert from_file.name == name
     assert torch.equal(_actions(from_file), _actions(make_controller(name)))
@@ -137,3 +139,44 @@ def test_each_stage_module_reads_its_own_options():
     p = Perceiver(1, 2, f)
     assert not hasattr(p, "formulation")
     assert p.reference_options.reference == f.reference and p.detour_options.detour == f.detour
+
+
+def test_stall_switch_overrides_only_robots_stuck_for_patience_steps():
+    # Three robots with learned λ rows; robot 0 stands still, robot 1 drives, robot 2 has arrived.
+    # Robot 0 switches on the patience-th still step and keeps the switched λ for `hold` steps
+    # after it moves again; the others keep their own λ throughout.
+    from tensordict import TensorDict
+
+    from srl_mpc_tensordict.modules.params import StallSwitch
+
+    switched = (1.0, 0.1, 0.2)
+    stage = StallSwitch(switched, patience=3, hold=2)
+    learned = torch.tensor([[[0.5, 5.0, 0.3], [0.4, 4.0, 0.25], [0.3, 3.0, 0.2]]])
+
+    def step(v0):
+        td = TensorDict({K.STATE: torch.zeros(1, 3, 3), K.MPC_PARAMS: learned.clone(),
+                         K.VELOCITY: torch.tensor([[[v0, 0.0], [0.8, 0.0], [0.0, 0.0]]]),
+                         K.ARRIVED: torch.tensor([[[False], [False], [True]]])}, batch_size=[1])
+        return stage(td).get(K.MPC_PARAMS)[0]
+
+    rows = [step(v0) for v0 in (0.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.5)]
+    uses = [bool(torch.equal(r[0], torch.tensor(switched))) for r in rows]
+    assert uses == [False, False, True, True, True, False, False]
+    for r in rows:
+        assert torch.equal(r[1:], learned[0, 1:])
+    for r, u in zip(rows, uses):
+        if not u:
+            assert torch.equal(r[0], learned[0, 0])
+
+
+def test_srl_mpc_stall_switch_is_a_lambda_stage_and_refuses_a_bad_lambda():
+    from srl_mpc_tensordict.modules.params import StallSwitch
+
+    ctrl = make_controller("srl_mpc", stall_switch=True, stall_patience=5)
+    stages = [m for m in ctrl.modules() if isinstance(m, StallSwitch)]
+    assert len(stages) == 1 and stages[0].patience == 5
+    assert not any(isinstance(m, StallSwitch) for m in make_controller("srl_mpc").modules())
+    with pytest.raises(ValueError, match="w_u"):
+        make_controller("srl_mpc", stall_switch=True, stall_lambda=(1.0, 20.0, 0.2))
+    with pytest.raises(ValueError, match="stall_lambda"):
+        make_controller("srl_mpc", stall_switch=True, stall_lambda=(1.0, 0.1))

@@ -105,7 +105,8 @@ class StuckRuleParams(TensorDictModuleBase):
         self._hold = None
         self._last_pos = None
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def switched_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """(*batch, N) bool: the robots that use ``switched`` this step (advances the counters)."""
         state = tensordict.get(K.STATE)
         speed = tensordict.get(K.VELOCITY)[..., 0].abs()
         shape = state.shape[:-1]
@@ -125,7 +126,35 @@ class StuckRuleParams(TensorDictModuleBase):
         self._hold = torch.where(trigger, torch.full_like(self._hold, self.hold),
                                  (self._hold - 1).clamp(min=0))
         self._hold = torch.where(jumped, torch.zeros_like(self._hold), self._hold)
-        use = (self._hold > 0)[..., None]
+        return self._hold > 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get(K.STATE)
+        use = self.switched_mask(tensordict)[..., None]
         lam = torch.where(use, self.switched.to(state), self.base.to(state))
-        tensordict.set(K.MPC_PARAMS, lam.expand(*shape, 3).clone())
+        tensordict.set(K.MPC_PARAMS, lam.expand(*state.shape[:-1], 3).clone())
+        return tensordict
+
+
+class StallSwitch(StuckRuleParams):
+    """rule_mpc's stuck switch behind a learned λ (``srl_mpc``'s ``stall_switch`` option): a
+    robot stuck for ``patience`` steps (as :class:`StuckRuleParams` defines it) uses ``switched``
+    for ``hold`` steps; every other robot keeps the λ the stages before wrote.
+
+    Reads and writes ``("agents","mpc_params")`` (*batch, N, 3); the switched λ is what the
+    policy's next update starts from, as for any λ it wrote itself.
+    """
+
+    in_keys = [K.STATE, K.VELOCITY, K.MPC_PARAMS]
+    out_keys = [K.MPC_PARAMS]
+
+    def __init__(self, switched: tuple[float, float, float] = (1.0, 0.1, 0.20), patience: int = 10,
+                 hold: int = 10, speed_threshold_mps: float = 0.05, jump_m: float = 1.0):
+        super().__init__(base=switched, switched=switched, patience=patience, hold=hold,
+                         speed_threshold_mps=speed_threshold_mps, jump_m=jump_m)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lam = tensordict.get(K.MPC_PARAMS)
+        use = self.switched_mask(tensordict)[..., None]
+        tensordict.set(K.MPC_PARAMS, torch.where(use, self.switched.to(lam), lam))
         return tensordict

@@ -130,15 +130,17 @@ class DeterministicActor(TensorDictModuleBase):
             return self.actor(tensordict)
 
 
-def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: ParamSpace):
-    """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate → its MPC
+def deployed_controller(policy: SRLMPCPolicy, formulation: Formulation, params: ParamSpace,
+                        lambda_stages: tuple = ()):
+    """The ``srl_mpc`` controller of a policy: deterministic actor → ParameterUpdate (→
+    ``lambda_stages``, e.g. a :class:`~srl_mpc_tensordict.modules.params.StallSwitch`) → its MPC
     (→ its guard), carrying the formulation and the λ space (initial λ) its envs must use."""
 
     if policy.mpc.formulation != formulation:
         raise ValueError("deployed_controller: the policy's MPC was built with another "
                          "formulation than the one given")
-    return controller_stack("srl_mpc", [DeterministicActor(policy.actor), ParameterUpdate(params)],
-                            policy.mpc, policy.guard, params=params)
+    return controller_stack("srl_mpc", [DeterministicActor(policy.actor), ParameterUpdate(params),
+                                        *lambda_stages], policy.mpc, policy.guard, params=params)
 
 
 def save_policy_checkpoint(path, networks: PolicyNetworks, formulation: Formulation,
@@ -195,13 +197,14 @@ def check_finite(state_dict: dict, what: str) -> None:
 def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                  limits: RobotLimits | None = None, solver: str | None = None,
                  solver_args: dict | None = None, rollout_solver: str | None = None,
-                 **formulation_fields):
+                 lambda_stages: tuple = (), **formulation_fields):
     """The ``srl_mpc`` controller from a checkpoint (default: the shipped policy).
 
     ``formulation`` None uses the formulation stored in the checkpoint: what the policy was
     trained with, plus any later fields its file names (the shipped file names ``detour`` and
     ``guard`` on although its weights were trained without them; ``summary["formulation_note"]``
     says so). A preset name or :class:`Formulation` overrides it, as do single fields.
+    ``lambda_stages`` run after the policy's λ update (``deployed_controller``).
     """
     ckpt = read_policy_checkpoint(checkpoint)
     if isinstance(formulation, Formulation):
@@ -226,7 +229,8 @@ def load_srl_mpc(checkpoint=None, formulation: Formulation | str | None = None,
                          f"match the policy networks: {err}") from err
     networks.eval()
     ctrl = deployed_controller(make_srl_mpc_policy(form, limits, params, networks, solver,
-                                                   solver_args, rollout_solver), form, params)
+                                                   solver_args, rollout_solver), form, params,
+                               tuple(lambda_stages))
     ctrl.checkpoint = ckpt
     return ctrl
 
