@@ -55,7 +55,8 @@ def _apply_config(p: argparse.ArgumentParser, argv) -> None:
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controllers", nargs="+", default=["manual_mpc"],
-                   help="controller names (make_controller)")
+                   help="controller names (make_controller) or controller files (YAML, "
+                        "controller_from_file; the cells are named after the file)")
     p.add_argument("--scenario", default="random_polygon", help="scenario name or YAML world file")
     p.add_argument("--robots", nargs="+", type=int, default=[15], help="robot counts N")
     p.add_argument("--episodes", type=int, default=100)
@@ -116,13 +117,39 @@ def fixed_params(args: dict) -> dict:
     return {k: args[k] for k in ("w_p", "w_u", "d_safe") if args.get(k) is not None}
 
 
+def is_controller_file(entry: str) -> bool:
+    """Whether a ``--controllers`` entry is a controller file (``controller_from_file``)."""
+    return entry.endswith((".yaml", ".yml"))
+
+
+def base_name(entry: str) -> str:
+    """The registry name behind a ``--controllers`` entry: the entry itself, or a controller
+    file's ``controller:`` key (refused with a clear error when the file has none)."""
+    if not is_controller_file(entry):
+        return entry
+    import yaml
+
+    path = Path(entry)
+    if not path.is_file():
+        raise SystemExit(f"evaluate.py: controller file {entry!r} does not exist")
+    cfg = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(cfg, dict) or "controller" not in cfg:
+        raise SystemExit(f"evaluate.py: controller file {entry!r} must be a mapping with a "
+                         "'controller' key")
+    return str(cfg["controller"])
+
+
 def label(args: dict, name: str) -> str:
-    """The controller column of a cell: ``name`` plus ``--label`` (or the λ overrides given),
-    plus ``_nodetour`` / ``_noguard`` / ``_nostaticcap`` for an MPC controller run with
-    ``--no-detour`` / ``--no-guard`` / ``--no-static-cap``."""
+    """The controller column of a cell: ``name`` (a controller file: its file name without
+    ``.yaml``) plus ``--label`` (or the λ overrides given), plus ``_nodetour`` / ``_noguard`` /
+    ``_nostaticcap`` for an MPC controller run with ``--no-detour`` / ``--no-guard`` /
+    ``--no-static-cap``."""
     from srl_mpc_tensordict.controllers import MPC_CONTROLLERS
 
-    if name in MPC_CONTROLLERS:
+    base = base_name(name)
+    if is_controller_file(name):
+        name = Path(name).stem
+    if base in MPC_CONTROLLERS:
         name += "".join(suffix for flag, (_, suffix, _) in FEATURES_OFF.items() if args.get(flag))
     lam = fixed_params(args)
     if not lam:
@@ -153,10 +180,11 @@ def _die_with_parent(poll_s: float = 2.0) -> None:
 def run_cell(args: dict, name: str, n: int):
     """Evaluate one (controller, N) cell; returns (summary, GIF paths). Runs in a worker too."""
     torch.set_num_threads(args["threads"])
-    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS
+    from srl_mpc_tensordict.controllers import MPC_CONTROLLERS, controller_from_file
     from srl_mpc_tensordict.evaluation import evaluate
     from srl_mpc_tensordict.render import save_gif
 
+    entry, name = name, base_name(name)
     kw = {}
     if name in MPC_CONTROLLERS and args["formulation"] != "default":
         kw["formulation"] = args["formulation"]
@@ -168,13 +196,15 @@ def run_cell(args: dict, name: str, n: int):
     if name in MPC_CONTROLLERS:
         kw.update({field: off for flag, (field, _, off) in FEATURES_OFF.items() if args.get(flag)})
     t0 = time.time()
-    res = evaluate(name, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
+    # A controller file is built here, with the flags' options over its own.
+    controller, kw = (controller_from_file(entry, **kw), {}) if entry != name else (name, kw)
+    res = evaluate(controller, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),
                    perturbation=args["perturbation"], level=args["level"],
                    record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
     s = res.summary
     has_lambda = name in MPC_CONTROLLERS  # (the env carries a λ for every controller)
-    name = s["controller"] = label(args, name)
+    name = s["controller"] = label(args, entry)
     s["wall_s"] = round(time.time() - t0, 1)
     print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
           f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
@@ -199,7 +229,7 @@ def main(argv=None):
                          f"--perturbation={args.perturbation!r}, --level={args.level!r})")
     lam = fixed_params(vars(args))
     fixed = ("manual_mpc", "dist_mpc", "rule_mpc")
-    if lam and any(c not in fixed for c in args.controllers):
+    if lam and any(base_name(c) not in fixed for c in args.controllers):
         raise SystemExit(f"evaluate.py: --w-p/--w-u/--d-safe ({lam}) apply to {list(fixed)} only; "
                          f"got --controllers {args.controllers}")
     if args.label and not lam:

@@ -196,3 +196,27 @@ def test_pool_workers_exit_when_the_job_is_killed(tmp_path, repo_root):
         time.sleep(0.5)
     os.kill(worker, signal.SIGKILL)
     raise AssertionError(f"worker {worker} outlived its killed job")
+
+
+def test_a_controller_file_is_a_cell_named_after_the_file(tmp_path, repo_root):
+    # A controller file's options reach the controller: its cell equals a direct evaluate call
+    # with the same options, differs from the plain controller, and is named after the file.
+    from srl_mpc_tensordict.evaluation import evaluate
+
+    path = tmp_path / "manual_wp1.yaml"
+    path.write_text("controller: manual_mpc\nw_p: 1.0\nd_safe: 0.3\n")
+    rows = main(["--controllers", str(path), "manual_mpc", "--robots", "3",
+                 "--out", str(tmp_path / "out")] + BASE)
+    assert [r["controller"] for r in rows] == ["manual_wp1", "manual_mpc"]
+    direct = evaluate("manual_mpc", n_robots=3, episodes=1, seed=100, progress=False, w_p=1.0,
+                      d_safe=0.3).summary
+    assert rows[0]["path_mean"] == pytest.approx(direct["path_mean"])
+    assert rows[0]["path_mean"] != pytest.approx(rows[1]["path_mean"])
+    # The file's own controller decides what the λ flags may apply to.
+    with pytest.raises(SystemExit, match="apply to"):
+        main(["--controllers", str(repo_root / "configs/variants/srl_mpc_stall_switch.yaml"),
+              "--w-u", "5",
+              "--out", str(tmp_path / "bad")] + BASE)
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["--controllers", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "bad")]
+             + BASE)
