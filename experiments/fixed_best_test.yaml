@@ -6,7 +6,7 @@ w_p: 1.0
 w_u: 10.0
 d_safe: 0.2
 label: _best
-robots: [25, 30, 40]
+robots: [10, 15, 20, 25, 30, 40]
 episodes: 100
 seed: test
 gifs: 0
