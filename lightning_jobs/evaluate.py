@@ -127,15 +127,12 @@ def base_name(entry: str) -> str:
     file's ``controller:`` key (refused with a clear error when the file has none)."""
     if not is_controller_file(entry):
         return entry
-    import yaml
+    from srl_mpc_tensordict.controllers import read_controller_file
 
-    path = Path(entry)
-    if not path.is_file():
-        raise SystemExit(f"evaluate.py: controller file {entry!r} does not exist")
-    cfg = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(cfg, dict) or "controller" not in cfg:
-        raise SystemExit(f"evaluate.py: controller file {entry!r} must be a mapping with a "
-                         "'controller' key")
+    try:
+        cfg = read_controller_file(entry)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"evaluate.py: {err}") from None
     return str(cfg["controller"])
 
 

@@ -333,6 +333,23 @@ _learned("rl_rvo_reference", "RLRVOController", lambda: baselines.rl_rvo.RVOActo
          algo="rl_rvo")
 
 
+def read_controller_file(path) -> dict:
+    """The mapping of a controller file (``controller: NAME`` plus its options), refused with
+    a clear error when the file is missing or has no ``controller`` key."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"controller_from_file: {path}: no such file (does not exist)")
+    cfg = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(cfg, dict) or "controller" not in cfg:
+        raise ValueError(f"controller_from_file: {path} must be a mapping with a 'controller' "
+                         f"key (one of {list(_BUILDERS)})")
+    return cfg
+
+
 def controller_from_file(path, **overrides):
     """A controller from a YAML file: ``controller: NAME`` plus its options, e.g.
 
@@ -342,16 +359,5 @@ def controller_from_file(path, **overrides):
 
     ``overrides`` win over the file. ``configs/controllers/`` holds one file per controller with
     its defaults."""
-    from pathlib import Path
-
-    import yaml
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"controller_from_file: {path}: no such file")
-    cfg = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(cfg, dict) or "controller" not in cfg:
-        raise ValueError(f"controller_from_file: {path} must be a mapping with a 'controller' "
-                         f"key (one of {list(_BUILDERS)})")
-    cfg.update(overrides)
+    cfg = {**read_controller_file(path), **overrides}
     return make_controller(cfg.pop("controller"), **cfg)
