@@ -350,3 +350,32 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     assert planner._fields[(0, 0)][3] == line
     assert chain(extended, far) == chain(full, far)
     np.testing.assert_array_equal(extended[pred >= 0], pred[pred >= 0])
+
+
+def test_clearance_map_is_the_distance_transform_of_the_union():
+    """The clearance map is built from per-object squared distance maps; oracle: scipy's
+    Euclidean distance transform of the union of every occupied cell, equal bit for bit."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    planner = ParkedDetour(1, 12, margin_m=MARGIN)
+    for trial in range(20):
+        planner.reset()
+        centres = rng.uniform(-0.5, 10.5, size=(12, 2))
+        # Boxes from 0.04 m (no cell centre inside: left off the map) to 0.8 m across.
+        shapes = np.stack([np.asarray(p.exterior.coords)[:4]
+                           for p in _boxes(centres, half=0.02)])
+        shapes = centres[:, None] + (shapes - centres[:, None]) * rng.uniform(1.0, 20.0, (12, 1, 1))
+        stopped = rng.random(12) < 0.6
+        obstacles = _boxes(rng.uniform(1.0, 9.0, size=(int(trial % 3), 2)), half=0.4) or None
+        clear = planner._clearance(0, stopped, shapes, obstacles)
+        objects = [shapely.Polygon(shapes[j]) for j in np.nonzero(stopped)[0]] + (obstacles or [])
+        occ = np.zeros((planner.size, planner.size), dtype=bool)
+        for g in objects:
+            occ |= shapely.contains_xy(g, planner._gx, planner._gy)
+        if not occ.any():
+            assert np.isinf(clear).all()
+            continue
+        expected = np.maximum(ndimage.distance_transform_edt(~occ) * planner.cell
+                              - 0.5 * planner.cell, 0.0)
+        np.testing.assert_array_equal(clear, expected)

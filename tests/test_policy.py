@@ -145,7 +145,7 @@ def test_loss_runs_the_encoder_once_and_equals_the_full_critic_loss(batch_and_mo
     with torch.no_grad():  # off the zero-initialised actor output, so every weight has a gradient
         saved = [p.clone() for p in params]
         for p in params:
-            p.add_(0.05 * torch.randn_like(p))
+            p.add_(0.02 * torch.randn_like(p))
     calls = []
     hook = module.networks.encoder.register_forward_hook(lambda *a: calls.append(1))
     try:
@@ -403,3 +403,53 @@ def test_frozen_lambda_space_survives_save_and_load(tmp_path):
     env.step(td)
     assert torch.allclose(find_perception(env).perceiver.params[0, :, 1], torch.full((3,), 10.0, dtype=torch.float64))
     assert torch.allclose(find_perception(env).perceiver.params[0, :, 0], torch.full((3,), 0.5, dtype=torch.float64))
+
+
+def test_kl_to_init_is_the_kl_of_the_tanh_normals_and_zero_at_the_start(batch_and_module):
+    """``kl_to_init``'s penalty: closed-form KL of the pre-tanh Gaussians. Oracle: a Monte Carlo
+    estimate of KL(π_θ ‖ π_init) on the actor's own TanhNormal distributions."""
+    from srl_mpc_tensordict.policy import DEFAULT_CHECKPOINT
+
+    batch, base = batch_and_module
+    cfg = TrainConfig(**{**base.cfg.to_dict(), "init_from": str(DEFAULT_CHECKPOINT),
+                         "kl_to_init": 0.5})
+    module = PPOModule(cfg)
+    batch = batch.clone()
+    with torch.no_grad():
+        module.gae(batch)
+    data = flatten_active(batch)[:64]
+    kl0 = module.kl_to_anchor(data)
+    assert kl0.item() == 0.0  # the fine-tune starts at its anchor
+    torch.manual_seed(1)
+    with torch.no_grad():  # move the policy away from its anchor
+        for p in module.networks.actor.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    kl = module.kl_to_anchor(data)
+    kl.backward()
+    assert kl.item() > 0 and any(p.grad is not None and p.grad.abs().sum() > 0
+                                 for p in module.networks.actor.parameters())
+    # Monte Carlo on the TanhNormals, over frames whose pre-tanh means are away from saturation.
+    (anchor,) = module._anchor
+    anchored = make_srl_mpc_policy(module.formulation, module.limits, module.param_space, anchor)
+    with torch.no_grad():
+        d_new = module.policy.actor.get_dist(data.clone())
+        d_old = anchored.actor.get_dist(data.clone())
+        x = d_new.sample((20000,))
+        mc = (d_new.log_prob(x) - d_old.log_prob(x)).mean(0)  # (M,)
+        loc, scale = module.networks.actor(module.networks.encoder(data.get(K.OBS_GSF),
+                                                                   data.get(K.OBS_SELF)))
+        loc0, scale0 = anchor.actor(anchor.encoder(data.get(K.OBS_GSF), data.get(K.OBS_SELF)))
+        closed = torch.distributions.kl_divergence(torch.distributions.Normal(loc, scale),
+                                                   torch.distributions.Normal(loc0, scale0)).sum(-1)
+    ok = (loc.abs().amax(-1) < 1.5) & (loc0.abs().amax(-1) < 1.5)
+    assert ok.sum() >= 8
+    assert ((mc[ok] - closed[ok]).abs() <= 0.01 + 0.05 * closed[ok]).all()
+    assert torch.isclose(kl.detach(), closed.mean(), rtol=1e-5)
+
+
+def test_kl_to_init_needs_an_anchor_and_a_non_negative_weight():
+    with pytest.raises(ValueError, match="kl_to_init=0.1 needs init_from"):
+        TrainConfig(kl_to_init=0.1)
+    with pytest.raises(ValueError, match="kl_to_init=-1.0 must be >= 0"):
+        TrainConfig(kl_to_init=-1.0, init_from="x.pt")
+    assert PPOModule(TrainConfig(n_robots=6, num_envs=2, collector="sync"))._anchor == ()

@@ -93,6 +93,7 @@ class ParkedDetour:
         self.goal_shift_m = float(goal_shift_m)
         axis = self.lo + self.cell * np.arange(self.size)
         self._gx, self._gy = np.meshgrid(axis, axis, indexing="ij")
+        self._ij = np.indices((self.size, self.size), dtype=np.int32)
         idx = np.arange(self.size * self.size).reshape(self.size, self.size)
         src, dst, length = [], [], []
         for dx, dy in _MOVES:
@@ -118,10 +119,12 @@ class ParkedDetour:
             # per world: {known stopped set (bytes): clearance map}, {object: rasterised cells}
             self._clears: list[dict] = [{} for _ in range(self.b)]
             self._occ: list[dict] = [{} for _ in range(self.b)]
+            self._sq: list[dict] = [{} for _ in range(self.b)]  # {object: squared distance map}
             self._fields: dict = {}
         for bi in worlds:
             self._clears[bi] = {}
             self._occ[bi] = {}
+            self._sq[bi] = {}
             for k in [k for k in self._fields if k[0] == bi]:
                 del self._fields[k]
 
@@ -138,30 +141,50 @@ class ParkedDetour:
         i1, j1 = self._cells(np.array([x1, y1]) + self.cell) + 1
         return i0, i1, j0, j1, shapely.contains_xy(g, self._gx[i0:i1, j0:j1], self._gy[i0:i1, j0:j1])
 
-    def _clearance(self, bi: int, stopped: np.ndarray, robot_vertices: np.ndarray,
-                   obstacle_polys) -> np.ndarray:
-        """Clearance map of world ``bi`` round the robots ``stopped`` ((N,) bool) and its obstacle
-        parts (each object's cells are rasterised once per world reset; stopped robots and
-        obstacles do not move)."""
-        occ_cache = self._occ[bi]
-        keys = [("robot", int(j)) for j in np.nonzero(stopped)[0]]
-        if obstacle_polys is not None:
-            keys += [("obstacle", m) for m in range(len(obstacle_polys))]
-        if not keys:
-            return np.full((self.size, self.size), np.inf)
-        occ = np.zeros((self.size, self.size), dtype=bool)
-        for key in keys:
+    def _object_sq(self, bi: int, key: tuple, robot_vertices: np.ndarray, obstacle_polys):
+        """(size, size) int32 squared distance, in cells², from every cell centre to the nearest
+        cell centre inside object ``key`` of world ``bi`` (None where it holds none). Cached until
+        the world's maps are reset: stopped robots and obstacle parts do not move."""
+        cache = self._sq[bi]
+        if key not in cache:
+            occ_cache = self._occ[bi]
             if key not in occ_cache:
                 g = (polygons_from_vertices(robot_vertices[key[1]][None])[0] if key[0] == "robot"
                      else obstacle_polys[key[1]])
                 occ_cache[key] = self._raster(g)
             i0, i1, j0, j1, cells = occ_cache[key]
-            occ[i0:i1, j0:j1] |= cells
-        if not occ.any():  # nothing large enough to hold a cell centre: nothing to plan round
+            if not cells.any():
+                cache[key] = None
+            else:
+                occ = np.zeros((self.size, self.size), dtype=bool)
+                occ[i0:i1, j0:j1] = cells
+                # scipy's feature transform gives the nearest occupied cell; the squared
+                # distance stays an exact integer (its distance map is the square root of it).
+                d = ndimage.distance_transform_edt(~occ, return_distances=False,
+                                                   return_indices=True) - self._ij
+                cache[key] = d[0] * d[0] + d[1] * d[1]
+        return cache[key]
+
+    def _clearance(self, bi: int, stopped: np.ndarray, robot_vertices: np.ndarray,
+                   obstacle_polys) -> np.ndarray:
+        """Clearance map of world ``bi`` round the robots ``stopped`` ((N,) bool) and its obstacle
+        parts: the distance from each cell centre to the nearest occupied one, less half a cell
+        for the polygon edge lying between centres (0 inside; inf with nothing on the map).
+
+        The nearest occupied cell of a union is the nearest of each object's own, so the map is
+        the minimum of per-object squared distance maps, each computed once per world reset:
+        bit for bit the Euclidean distance transform of the union, without one per stopped set
+        (``tests/test_detour.py`` checks it against ``ndimage.distance_transform_edt``).
+        """
+        keys = [("robot", int(j)) for j in np.nonzero(stopped)[0]]
+        if obstacle_polys is not None:
+            keys += [("obstacle", m) for m in range(len(obstacle_polys))]
+        maps = [sq for sq in (self._object_sq(bi, k, robot_vertices, obstacle_polys) for k in keys)
+                if sq is not None]
+        if not maps:  # nothing large enough to hold a cell centre: nothing to plan round
             return np.full((self.size, self.size), np.inf)
-        # Distance from each free cell centre to the nearest occupied one, less half a cell for
-        # the polygon edge lying between centres (0 inside).
-        return np.maximum(ndimage.distance_transform_edt(~occ) * self.cell - 0.5 * self.cell, 0.0)
+        sq = maps[0] if len(maps) == 1 else np.minimum.reduce(maps)
+        return np.maximum(np.sqrt(sq.astype(np.float64)) * self.cell - 0.5 * self.cell, 0.0)
 
     def _graph(self, bi: int, known: bytes, thr: float) -> csr_matrix:
         """The grid graph of world ``bi`` round the stopped set ``known`` for clearance ``thr``

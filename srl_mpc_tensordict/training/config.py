@@ -28,6 +28,9 @@ class TrainConfig:
         minibatch: robot-frames per PPO minibatch (paper 500); epochs: passes per batch (paper 3).
         gamma, gae_lambda: discount and GAE λ (0.99, 0.95).
         clip_epsilon, entropy_coeff, critic_coeff: ClipPPOLoss coefficients (0.2, 0.01, 1.0).
+        kl_to_init: weight of a KL(π_θ ‖ π_init) penalty on every minibatch, π_init being the
+            frozen ``init_from`` policy (0 = off, the paper's loss). An anchor against the drift
+            of long fine-tunes to low w_u; needs ``init_from``.
         lr, max_grad_norm: Adam learning rate and gradient clip norm (3e-4, 1.0).
         scenario, n_robots, num_envs: training worlds (random_polygon, 15 robots) batched per env.
         seed: training seed (0; never a held-out family of ``srl_mpc_tensordict.seeds``).
@@ -91,6 +94,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
     entropy_coeff: float = 0.01
+    kl_to_init: float = 0.0
     critic_coeff: float = 1.0
     lr: float = 3e-4
     max_grad_norm: float = 1.0
@@ -165,6 +169,11 @@ class TrainConfig:
         for name in ("val_every", "val_first"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 0")
+        if not self.kl_to_init >= 0:
+            raise ValueError(f"TrainConfig: kl_to_init={self.kl_to_init} must be >= 0 (0 = off)")
+        if self.kl_to_init > 0 and not self.init_from:
+            raise ValueError(f"TrainConfig: kl_to_init={self.kl_to_init} needs init_from (the "
+                             "policy file it anchors to); init_from is not set")
         if not -5.0 <= self.init_log_scale <= 0.0:
             raise ValueError(f"TrainConfig: init_log_scale={self.init_log_scale} must be in "
                              "[-5, 0] (the actor's log-scale clamp)")
@@ -251,7 +260,7 @@ class TrainConfig:
 # (``reward: {progress: 1.0}`` is ``reward_progress``).
 SECTIONS: dict[str, tuple[str, ...]] = {
     "ppo": ("frames", "frames_per_batch", "minibatch", "epochs", "gamma", "gae_lambda",
-            "clip_epsilon", "entropy_coeff", "critic_coeff", "lr", "max_grad_norm",
+            "clip_epsilon", "entropy_coeff", "kl_to_init", "critic_coeff", "lr", "max_grad_norm",
             "init_log_scale", "init_from", "ppo_threads"),
     "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
                   "threads"),

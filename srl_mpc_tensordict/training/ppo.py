@@ -292,9 +292,16 @@ class PPOModule(pl.LightningModule):
         self.limits = RobotLimits()
         self.param_space = cfg.param_space()
         self.networks = PolicyNetworks(init_log_scale=cfg.init_log_scale)
+        # The frozen policy that kl_to_init anchors to: a plain attribute, so that it is not
+        # trained, saved or counted among the networks (a resume rebuilds it from init_from).
+        self._anchor: tuple[PolicyNetworks, ...] = ()
         if cfg.init_from:
-
-            self.networks.load_state_dict(read_policy_checkpoint(cfg.init_from)["state_dict"])
+            state = read_policy_checkpoint(cfg.init_from)["state_dict"]
+            self.networks.load_state_dict(state)
+            if cfg.kl_to_init > 0:
+                anchor = PolicyNetworks(init_log_scale=cfg.init_log_scale)
+                anchor.load_state_dict(state)
+                self._anchor = (anchor.requires_grad_(False).eval(),)
         self.policy = make_srl_mpc_policy(self.formulation, self.limits, self.param_space,
                                           self.networks, cfg.solver,
                                           rollout_solver=cfg.rollout_solver)
@@ -420,16 +427,35 @@ class PPOModule(pl.LightningModule):
                     idx = perm[:1]
                 out = self.loss(data[idx])
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                if self._anchor:
+                    out["kl_to_init"] = self.kl_to_anchor(data[idx])
+                    total = total + cfg.kl_to_init * out["kl_to_init"]
                 opt.zero_grad()
                 self.manual_backward(total)
                 self.clip_gradients(opt, gradient_clip_val=cfg.max_grad_norm,
                                     gradient_clip_algorithm="norm")
                 opt.step()
                 for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx",
-                          "clip_fraction"):
+                          "clip_fraction", "kl_to_init"):
                     if k in out:
                         logs.setdefault(k, []).append(float(out[k].detach().mean()))
         return {k: sum(v) / len(v) for k, v in logs.items()}
+
+    def kl_to_anchor(self, data: TensorDictBase) -> torch.Tensor:
+        """Mean over the (M,) frames of ``data`` of KL(π_θ(·|o) ‖ π_init(·|o)) [nats].
+
+        Both policies are TanhNormals with the same bounds, i.e. the same bijection of their
+        pre-tanh Gaussians, and a KL divergence is unchanged by a bijection: so it is the closed
+        form of the two diagonal Gaussians (``tests/test_training.py`` checks it against a Monte
+        Carlo estimate on the TanhNormals)."""
+        (anchor,) = self._anchor
+        gsf, own = data.get(K.OBS_GSF), data.get(K.OBS_SELF)
+        loc, scale = self.networks.actor(self.networks.encoder(gsf, own))
+        with torch.no_grad():
+            loc0, scale0 = anchor.actor(anchor.encoder(gsf, own))
+        kl = torch.distributions.kl_divergence(torch.distributions.Normal(loc, scale),
+                                               torch.distributions.Normal(loc0, scale0))
+        return kl.sum(-1).mean()
 
     def training_step(self, batch: TensorDictBase, batch_idx: int):
         cfg = self.cfg
