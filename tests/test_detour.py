@@ -105,14 +105,15 @@ def _square(h):
 
 
 def test_env_reference_unchanged_for_a_robot_whose_line_is_free():
-    # Two robots park at once off robot 0's line (2, 5) → (8, 5): the planner has a map, robot 0
-    # is not blocked, and its reference is the plain one bit for bit.
+    # Two robots park at once 0.8 m off robot 0's line (2, 5) → (8, 5): near enough for the
+    # planner to check the line on its map, not close enough to block it; robot 0's reference
+    # is the plain one bit for bit.
     robots = [{"start": [2.0, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": _square(0.25)}]
     robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": _square(0.3)}
-               for y in (8.0, 2.0)]
+               for y in (6.1, 3.9)]
     refs = []
     for detour in (False, True):
-        # (every robot sensed: the parked robots are 4.2 m away, beyond the default range)
+        # (every robot sensed, whatever the default range)
         env = make_env("custom", robots=robots,
                        formulation=Formulation(detour=detour, sensing_range_m=None))
         td = env.reset()
@@ -379,3 +380,66 @@ def test_clearance_map_is_the_distance_transform_of_the_union():
         expected = np.maximum(ndimage.distance_transform_edt(~occ) * planner.cell
                               - 0.5 * planner.cell, 0.0)
         np.testing.assert_array_equal(clear, expected)
+
+
+def test_robots_far_from_the_static_set_are_never_blocked():
+    """``_near_static`` skips robots whose lines keep far from every object they plan round.
+    Oracle: the full sight check on the clearance map says none of the skipped lines is blocked,
+    and their goals do not move."""
+    rng = np.random.default_rng(5)
+    n = 16
+    planner = ParkedDetour(1, n, margin_m=MARGIN, goal_shift_m=0.25)
+    skipped = 0
+    for trial in range(30):
+        planner.reset()
+        centres = rng.uniform(0.0, 10.0, size=(n, 2))
+        shapes = np.stack([np.asarray(p.exterior.coords)[:4]
+                           for p in _boxes(centres, half=0.05)])
+        shapes = centres[:, None] + (shapes - centres[:, None]) * rng.uniform(1.0, 6.0, (n, 1, 1))
+        stopped = rng.random(n) < 0.4
+        known = rng.random((1, n, n)) < 0.7
+        obstacles = _boxes(rng.uniform(1.0, 9.0, size=(2, 2)), half=0.3)
+        pos, goal = centres[None].copy(), rng.uniform(0.0, 10.0, size=(1, n, 2))
+        radius = rng.uniform(0.1, 0.5, size=(1, n))
+        near = planner._near_static(pos, goal, radius, ~stopped[None], stopped[None], shapes[None],
+                                    [obstacles], None, known)
+        assert not near[0, stopped].any()  # stopped robots never plan
+        for i in np.nonzero(~stopped & ~near[0])[0]:
+            skipped += 1
+            clear = planner._clearance(0, known[0, i] & stopped, shapes, obstacles)
+            thr = 0.05 * np.ceil((radius[0, i] + MARGIN) / 0.05 - 1e-9)
+            assert not planner._blocked(clear, pos[0, i], goal[0, i][None], thr)[0]
+            np.testing.assert_array_equal(planner._shift_goal(clear, goal[0, i], thr), goal[0, i])
+    assert skipped > 50  # the test covers the skip
+
+
+def test_the_near_filter_leaves_every_aim_point_unchanged(monkeypatch):
+    """Oracle: the same rollout with every active robot planned (the filter switched off)."""
+    def run(filtered: bool):
+        if not filtered:
+            monkeypatch.setattr(ParkedDetour, "_near_static",
+                                lambda self, pos, goal, radius, active, *a: active.copy())
+        out = []
+        real = ParkedDetour.aim
+
+        def spy(self, *a, **k):
+            res = real(self, *a, **k)
+            out.append(res)
+            return res
+
+        monkeypatch.setattr(ParkedDetour, "aim", spy)
+        env = make_env("nonconvex", n_robots=12, num_envs=2, seed=7,
+                       formulation=Formulation.preset("default"))
+        td = env.reset()
+        act = torch.tensor([0.6, 0.3]).expand(2, 12, 2).clone()
+        for _ in range(40):
+            td.set(("agents", "action"), act)
+            td = env.step(td)["next"]
+        monkeypatch.undo()
+        return out
+
+    fast, full = run(True), run(False)
+    assert len(fast) == len(full) == 41 and any(r[2].any() for r in full)
+    for a, b in zip(fast, full):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)

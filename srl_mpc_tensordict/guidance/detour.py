@@ -330,6 +330,8 @@ class ParkedDetour:
         """
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
+        near = self._near_static(pos, goal, radius, active, stopped, robot_vertices,
+                                 obstacle_polys, line_start, known)
         for bi in range(self.b) if worlds is None else worlds:
             idx_all = np.nonzero(active[bi])[0]
             if known is None:
@@ -348,13 +350,73 @@ class ParkedDetour:
                         and k[2] not in groups]:
                 del self._fields[key]
             for key, (mask, idx) in groups.items():
+                idx = idx[near[bi, idx]]  # the others keep the plain goal (``_near_static``)
+                if not idx.size:
+                    continue
                 if key not in clears:
                     obst = None if obstacle_polys is None else obstacle_polys[bi]
                     clears[key] = self._clearance(bi, mask, robot_vertices[bi], obst)
-                if idx.size:
-                    self._aim_group(bi, key, idx, pos, goal, radius, line_start, aim, target,
-                                    used)
+                self._aim_group(bi, key, idx, pos, goal, radius, line_start, aim, target, used)
         return aim, target, used
+
+    def _near_static(self, pos, goal, radius, active, stopped, robot_vertices, obstacle_polys,
+                     line_start, known) -> np.ndarray:
+        """(B, N) bool: active robots whose lines to the goal may come within their needed
+        clearance of an object they plan round; the others can be neither blocked nor have their
+        goal shifted, so they keep the plain goal without a look at the map.
+
+        The test is exact, not a heuristic: every occupied cell centre lies in its object's
+        bounding disc (vertex mean, farthest vertex), a sample on a line rounds to a cell centre
+        at most √2/2 cell away, and the map subtracts half a cell. A line whose distance to every
+        disc is at least the needed clearance plus those (√2/2 + 1/2) cells has a clearance of
+        at least that on every sample, where ``_blocked`` finds nothing. Lines that leave the
+        grid (whose samples are clamped onto it) always count as near.
+        """
+        half = 0.5 * self.cell
+        thr = half * np.ceil((radius + self.margin) / half - 1e-9)  # as in ``_aim_group``
+        reach = thr + (math.sqrt(0.5) + 0.5) * self.cell + 1e-6  # (B, N)
+        centre = robot_vertices.mean(-2)  # (B, N, 2)
+        r = np.linalg.norm(robot_vertices - centre[..., None, :], axis=-1).max(-1)  # (B, N)
+        plans_round = stopped[:, None, :] if known is None else known & stopped[:, None, :]
+        hi = self.lo + self.cell * (self.size - 1)
+        starts = [pos] if line_start is None else [pos, line_start]
+        near = np.zeros(active.shape, dtype=bool)
+        for a in starts:
+            near |= ((a < self.lo) | (a > hi) | (goal < self.lo) | (goal > hi)).any(-1)
+            gap = self._segment_gap(a, goal, centre, r)  # (B, N, N)
+            near |= (plans_round & (gap < reach[..., None])).any(-1)
+            if obstacle_polys is not None:
+                oc, orad = self._obstacle_discs(obstacle_polys)
+                near |= (self._segment_gap(a, goal, oc, orad) < reach[..., None]).any(-1)
+        return near & active
+
+    @staticmethod
+    def _segment_gap(a: np.ndarray, b: np.ndarray, centre: np.ndarray, r: np.ndarray):
+        """(B, N, O) distance from the segments a → b ((B, N, 2)) to the discs (centre (B, O, 2),
+        radius (B, O)), negative inside."""
+        seg = (b - a)[:, :, None, :]
+        rel = centre[:, None, :, :] - a[:, :, None, :]
+        t = np.clip((rel * seg).sum(-1) / np.maximum((seg * seg).sum(-1), 1e-12), 0.0, 1.0)
+        return np.linalg.norm(rel - t[..., None] * seg, axis=-1) - r[:, None, :]
+
+    def _obstacle_discs(self, obstacle_polys) -> tuple[np.ndarray, np.ndarray]:
+        """(B, M, 2) centres and (B, M) radii of discs that hold each obstacle part (radius −inf
+        for an empty part; cached while the env passes the same array: obstacles stay put)."""
+        cached = getattr(self, "_odiscs", None)
+        if cached is not None and cached[0] is obstacle_polys:
+            return cached[1], cached[2]
+        polys = np.asarray(obstacle_polys, dtype=object)
+        flat = polys.ravel()
+        xy, owner = shapely.get_coordinates(flat, return_index=True)
+        count = np.bincount(owner, minlength=flat.size)
+        centre = np.zeros((flat.size, 2))
+        np.add.at(centre, owner, xy)
+        centre /= np.maximum(count, 1)[:, None]
+        r = np.full(flat.size, -np.inf)
+        np.maximum.at(r, owner, np.linalg.norm(xy - centre[owner], axis=-1))
+        out = centre.reshape(*polys.shape, 2), r.reshape(polys.shape)
+        self._odiscs = (obstacle_polys, *out)
+        return out
 
     def _aim_group(self, bi, key, idx, pos, goal, radius, line_start, aim, target, used) -> None:
         """``aim`` for the robots ``idx`` of world ``bi`` that plan round the same stopped set
