@@ -8,7 +8,10 @@ Parked robots and obstacle parts never move, so a global planner over them is ch
 enough: ``Formulation.detour = True`` turns this on (off in the literal reading and by default).
 
 For each world, a clearance map (distance from every cell centre to the nearest stopped robot or
-obstacle part) is rebuilt when the set of stopped robots changes. A robot whose straight segment
+obstacle part) is rebuilt when the set of stopped robots changes, as the minimum of per-object
+distance maps that are computed once per world. A robot whose line keeps farther from every
+object's bounding disc than its needed clearance plus the grid's rounding cannot be blocked,
+and keeps the plain goal without a look at the map. A robot whose straight segment
 to its goal dips below ``radius + d_safe + margin`` of that set (its circumscribed radius, its
 current d_safe and ``detour_margin_m``; deeper than at either end, so robots that start or end
 next to a parked robot are not counted as blocked) gets a Dijkstra distance-to-goal field over the grid
