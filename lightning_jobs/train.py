@@ -151,11 +151,16 @@ def main(argv=None):
     # Lightning's own SIGTERM handler would raise SIGTERMException at the end of the batch
     # instead, skipping all of that; Lightning has no public switch for it, hence the override.
     trainer._signal_connector.register_signal_handlers = lambda: None
-    print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
-          f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
-          f"{cfg.steps_per_batch} steps"
-          f"{f' × {cfg.workers} workers' if cfg.collector in ('multisync', 'ray') else ''}); "
-          f"MLflow {uri} run {rid}")
+    workers = f" × {cfg.workers} workers" if cfg.collector in ("multisync", "ray") else ""
+    if cfg.mix.strip():
+        stages = ", ".join(f"{k} batches of {name} N = {n} ({cfg.num_envs} worlds × "
+                           f"{cfg.steps_for(n)} steps{workers})" for name, n, k in cfg.stages())
+        print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches, the curriculum "
+              f"{stages} in turn; MLflow {uri} run {rid}")
+    else:
+        print(f"PPO: {cfg.frames:,} robot-frames = {cfg.total_batches} batches of "
+              f"{cfg.robot_frames_per_batch} ({cfg.num_envs} worlds × {cfg.n_robots} robots × "
+              f"{cfg.steps_per_batch} steps{workers}); MLflow {uri} run {rid}")
     with GracefulStop() as stop:
         module.stop = stop
         try:
@@ -181,8 +186,10 @@ def main(argv=None):
 
 
 def default_run_name(cfg) -> str:
-    """``ppo_<scenario>_N<robots>_<start time>``: tells runs apart in the MLflow run list."""
-    return f"ppo_{cfg.scenario}_N{cfg.n_robots}_{time.strftime('%Y%m%d-%H%M%S')}"
+    """``ppo_<scenario>_N<robots>_<start time>`` (``ppo_mix_<start time>`` with a ``mix``): tells
+    runs apart in the MLflow run list."""
+    what = "mix" if cfg.mix.strip() else f"{cfg.scenario}_N{cfg.n_robots}"
+    return f"ppo_{what}_{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def _finish(args, cfg, out, module, client, rid, res, export, last_val, stopped):

@@ -453,3 +453,25 @@ def test_kl_to_init_needs_an_anchor_and_a_non_negative_weight():
     with pytest.raises(ValueError, match="kl_to_init=-1.0 must be >= 0"):
         TrainConfig(kl_to_init=-1.0, init_from="x.pt")
     assert PPOModule(TrainConfig(n_robots=6, num_envs=2, collector="sync"))._anchor == ()
+
+
+def test_a_mix_switches_the_collector_at_each_stage_turn_on_new_worlds():
+    """``TrainConfig.mix``: the batches follow the curriculum's N, each turn on its own worlds,
+    and a stage switch is not counted as a collector restart."""
+    from srl_mpc_tensordict.training.ppo import CollectorDataset
+
+    cfg = TrainConfig(mix="random_polygon:4:1,circular:6:1", num_envs=1, frames_per_batch=24,
+                      minibatch=24, val_every=0, collector="sync")
+    module = PPOModule(cfg)
+    ds = CollectorDataset(module.make_collector,
+                          stage_of=lambda: cfg.stage_at(module.batches_done)[0])
+    robots, starts = [], []
+    for batch in ds:
+        robots.append(batch.get(K.ACTIVE).shape[-2])
+        starts.append(batch.get(K.STATE)[0, 0].clone())
+        module.batches_done += 1
+        if module.batches_done == 3:
+            break
+    assert robots == [4, 6, 4]
+    assert ds.rebuilds == 0
+    assert not torch.equal(starts[0], starts[2])  # turn 2 draws new random_polygon worlds

@@ -92,3 +92,40 @@ def test_every_field_is_in_one_section_and_sections_read_back():
     assert cfg.section("collector").workers == 3
     with pytest.raises(ValueError, match="name='optim' is unknown; allowed"):
         cfg.section("optim")
+
+
+def test_a_mix_is_a_cycle_of_stages_and_counts_its_batches():
+    cfg = TrainConfig(mix="random_polygon:6:2, circular:4:1", num_envs=2, collector="sync",
+                      frames_per_batch=100, frames=1000)
+    assert cfg.stages() == [("random_polygon", 6, 2), ("circular", 4, 1)]
+    turns = [cfg.stage_at(b) for b in range(6)]
+    assert turns == [(0, "random_polygon", 6), (0, "random_polygon", 6), (1, "circular", 4),
+                     (2, "random_polygon", 6), (2, "random_polygon", 6), (3, "circular", 4)]
+    # Oracle: count batch by batch, each of whole world steps of its stage's N.
+    frames, batches = 0, 0
+    while frames < cfg.frames:
+        n = cfg.stage_at(batches)[2]
+        frames += -(-100 // (2 * n)) * 2 * n
+        batches += 1
+    assert cfg.total_batches == batches
+    plain = TrainConfig(n_robots=7)
+    assert plain.stages() == [("random_polygon", 7, 1)] and plain.stage_at(123) == (0, "random_polygon", 7)
+
+
+@pytest.mark.parametrize("mix, match", [
+    ("random:6:2", "scenario 'random' is unknown; allowed"),
+    ("random_polygon:6", "must be 'scenario:N:batches'"),
+    ("random_polygon:0:1", "needs N >= 1 and batches >= 1"),
+    ("random_polygon:x:1", "needs whole numbers"),
+    ("custom:5:1", "scenario 'custom' is unknown"),
+])
+def test_a_bad_mix_is_refused(mix, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(mix=mix)
+
+
+def test_mix_scenarios_are_the_generated_scenarios():
+    from srl_mpc_tensordict.envs.scenarios import SCENARIOS
+    from srl_mpc_tensordict.training.config import TRAIN_SCENARIOS
+
+    assert set(TRAIN_SCENARIOS) == set(SCENARIOS) - {"custom"}

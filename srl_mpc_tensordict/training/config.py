@@ -16,6 +16,11 @@ from pathlib import Path
 from ..config import Formulation, ParamSpace, RewardConfig
 from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
 
+# The scenarios a ``mix`` stage may name: every generated one of ``envs.scenarios.SCENARIOS``
+# (not "custom", which takes the robots from a file). Spelled out so that reading a config does
+# not import the env (torch, torchrl); a test keeps the two lists equal.
+TRAIN_SCENARIOS = ("random_polygon", "cross", "nonconvex", "circular", "traffic")
+
 
 @dataclass
 class TrainConfig:
@@ -33,6 +38,11 @@ class TrainConfig:
             of long fine-tunes to low w_u; needs ``init_from``.
         lr, max_grad_norm: Adam learning rate and gradient clip norm (3e-4, 1.0).
         scenario, n_robots, num_envs: training worlds (random_polygon, 15 robots) batched per env.
+        mix: a curriculum of training worlds, ``"scenario:N:batches,..."`` (e.g.
+            ``"random_polygon:20:50,circular:20:25,random_polygon:40:25"``): the stages take
+            turns in that order, each for its number of PPO batches, and the cycle repeats. Each
+            turn starts a new collector on new worlds (its own env seed). Empty = ``scenario``
+            and ``n_robots`` throughout (they still name the validation scenario and the run).
         seed: training seed (0; never a held-out family of ``srl_mpc_tensordict.seeds``).
         collector: ``"multisync"`` (``MultiSyncCollector`` with ``workers`` processes of
             ``num_envs`` worlds each, one thread each; 1.6–1.7× the robot-frames/s of one process
@@ -100,6 +110,7 @@ class TrainConfig:
     max_grad_norm: float = 1.0
     scenario: str = "random_polygon"
     n_robots: int = 15
+    mix: str = ""
     num_envs: int = 8
     seed: int = 0
     collector: str = "multisync"
@@ -184,6 +195,7 @@ class TrainConfig:
             self.param_space()
         except ValueError as err:
             raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen: {err}") from None
+        self.stages()  # a malformed mix is refused here
         try:
             self.reward_config()
         except ValueError as err:
@@ -204,6 +216,45 @@ class TrainConfig:
         high = tuple(x if n in frozen else hi for n, x, hi in zip(names, initial, base.high))
         return ParamSpace(initial=initial, low=low, high=high)
 
+    def stages(self) -> list[tuple[str, int, int]]:
+        """The curriculum of ``mix`` as (scenario, N, batches) stages; one stage of
+        (``scenario``, ``n_robots``) without a mix."""
+        if not self.mix.strip():
+            return [(self.scenario, self.n_robots, 1)]
+        out = []
+        for part in self.mix.split(","):
+            fields = [x.strip() for x in part.split(":")]
+            if len(fields) != 3:
+                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} must be "
+                                 "'scenario:N:batches', e.g. 'random_polygon:20:50'")
+            name, n, k = fields
+            if name not in TRAIN_SCENARIOS:
+                raise ValueError(f"TrainConfig: mix={self.mix!r}: scenario {name!r} is unknown; "
+                                 f"allowed: {list(TRAIN_SCENARIOS)}")
+            try:
+                n, k = int(n), int(k)
+            except ValueError:
+                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} needs "
+                                 "whole numbers for N and batches") from None
+            if n < 1 or k < 1:
+                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} needs "
+                                 "N >= 1 and batches >= 1")
+            out.append((name, n, k))
+        return out
+
+    def stage_at(self, batch: int) -> tuple[int, str, int]:
+        """(turn, scenario, N) of the 0-based PPO batch ``batch``; ``turn`` counts the stage
+        turns before it (always 0 without a mix)."""
+        if not self.mix.strip():
+            return 0, self.scenario, self.n_robots
+        stages = self.stages()
+        cycle, rest = divmod(int(batch), sum(k for *_, k in stages))
+        for j, (name, n, k) in enumerate(stages):
+            if rest < k:
+                return cycle * len(stages) + j, name, n
+            rest -= k
+        raise AssertionError("unreachable")
+
     def formulation_preset(self):
         """The training env's :class:`~srl_mpc_tensordict.config.Formulation`."""
 
@@ -222,12 +273,16 @@ class TrainConfig:
         """Processes that collect a batch: ``workers`` for ``multisync`` and ``ray``, else 1."""
         return self.workers if self.collector in ("multisync", "ray") else 1
 
+    def steps_for(self, n_robots: int) -> int:
+        """World steps each collector process takes per batch of worlds of ``n_robots``:
+        ceil(frames_per_batch / (processes · num_envs · n_robots))."""
+        per_step = self.collector_processes * self.num_envs * n_robots
+        return -(-self.frames_per_batch // per_step)
+
     @property
     def steps_per_batch(self) -> int:
-        """World steps each collector process takes per batch:
-        ceil(frames_per_batch / (processes · num_envs · n_robots))."""
-        per_step = self.collector_processes * self.num_envs * self.n_robots
-        return -(-self.frames_per_batch // per_step)
+        """``steps_for(n_robots)``."""
+        return self.steps_for(self.n_robots)
 
     @property
     def robot_frames_per_batch(self) -> int:
@@ -236,7 +291,20 @@ class TrainConfig:
 
     @property
     def total_batches(self) -> int:
-        return -(-self.frames // self.robot_frames_per_batch)
+        """PPO batches until ``frames`` (following the curriculum of ``mix``)."""
+        if not self.mix.strip():
+            return -(-self.frames // self.robot_frames_per_batch)
+        per = [(self.steps_for(n) * self.num_envs * n * self.collector_processes, k)
+               for _, n, k in self.stages()]
+        cycle_frames, cycle_batches = sum(f * k for f, k in per), sum(k for _, k in per)
+        full, left = divmod(self.frames, cycle_frames)
+        batches = full * cycle_batches
+        for f, k in per:
+            if left <= 0:
+                break
+            take = min(k, -(-left // f))
+            batches, left = batches + take, left - take * f
+        return batches
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -264,7 +332,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
             "init_log_scale", "init_from", "ppo_threads"),
     "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
                   "threads"),
-    "task": ("scenario", "n_robots", "seed", "lambda0_w_p", "lambda0_w_u", "lambda0_d_safe",
+    "task": ("scenario", "n_robots", "mix", "seed", "lambda0_w_p", "lambda0_w_u", "lambda0_d_safe",
              "lambda_frozen"),
     "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
                "reward_world_stall"),

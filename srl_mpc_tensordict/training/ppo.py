@@ -40,14 +40,16 @@ VALUE_TARGET = (K.AGENTS, "value_target")
 _LOSS_KEYS = [K.OBS_GSF, K.OBS_SELF, K.DELTA_PARAMS, LOG_PROB, ADVANTAGE, VALUE_TARGET, VALUE]
 
 
-def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int):
+def make_train_env(cfg: TrainConfig, formulation: Formulation, seed: int,
+                   scenario: str | None = None, n_robots: int | None = None):
     """Training worlds (``mode="training"``: per-robot respawn, parked arrivals) with a per-robot
-    running return; λ space and reward from ``cfg``."""
+    running return; λ space and reward from ``cfg``; ``scenario`` and ``n_robots`` default to
+    ``cfg``'s (a ``mix`` stage passes its own)."""
     from torchrl.envs import RewardSum
 
-
     shield_worker()  # in a collector worker: the main process handles SIGTERM / SIGINT
-    return make_env(cfg.scenario, n_robots=cfg.n_robots, num_envs=cfg.num_envs, seed=seed,
+    return make_env(scenario or cfg.scenario, n_robots=n_robots or cfg.n_robots,
+                    num_envs=cfg.num_envs, seed=seed,
                     mode="training", formulation=formulation, params=cfg.param_space(),
                     reward=cfg.reward_config(),
                     transforms=[RewardSum(in_keys=[K.REWARD], out_keys=[EPISODE_RETURN],
@@ -130,9 +132,14 @@ class CollectorDataset(IterableDataset):
     marks the collector for replacement too. ``stall_s`` = 0 turns the watchdog off.
     """
 
-    def __init__(self, make_collector, stall_s: float = 0.0, max_rebuilds: int = 3):
+    def __init__(self, make_collector, stall_s: float = 0.0, max_rebuilds: int = 3,
+                 stage_of=None):
         super().__init__()
         self.make_collector = make_collector
+        # () -> the curriculum turn of the next batch (``TrainConfig.mix``): when it changes, the
+        # collector is shut down and the next one built for the new stage (not a restart).
+        self.stage_of = stage_of
+        self._stage = None
         self.stall_s, self.max_rebuilds = float(stall_s), int(max_rebuilds)
         self.weights_s = 30.0
         self.collector = None
@@ -146,12 +153,15 @@ class CollectorDataset(IterableDataset):
             self._shutdown(self.collector)
 
     def __iter__(self):
+        self._stage = self.stage_of() if self.stage_of else None
         self.collector = self.make_collector(self.rebuilds)
         it = iter(self.collector)
         try:
             while True:
                 if self._stalled is not None:  # from this loop or from update_weights
                     it = self._rebuild()
+                elif self.stage_of is not None and self.stage_of() != self._stage:
+                    it = self._next_stage()
                 try:
                     with watchdog(self.stall_s, "collecting a batch"):
                         batch = next(it)
@@ -185,6 +195,13 @@ class CollectorDataset(IterableDataset):
         if dog.fired:
             self._stalled = f"{what} took longer than {seconds:g} s"  # next batch: new collector
 
+    def _next_stage(self):
+        """The collector of the curriculum's next stage (the current one is shut down)."""
+        self._shutdown(self.collector)
+        self._stage = self.stage_of()
+        self.collector = self.make_collector(self.rebuilds)
+        return iter(self.collector)
+
     def _rebuild(self):
         if self.rebuilds >= self.max_rebuilds:
             raise CollectorStalled(f"{self._stalled}, after {self.rebuilds} collector restarts; "
@@ -194,6 +211,7 @@ class CollectorDataset(IterableDataset):
                     self._stalled, self.rebuilds, self.max_rebuilds)
         self._shutdown(self.collector, kill=True)
         self._stalled = None
+        self._stage = self.stage_of() if self.stage_of else None
         self.collector = self.make_collector(self.rebuilds)
         return iter(self.collector)
 
@@ -343,15 +361,19 @@ class PPOModule(pl.LightningModule):
         from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg = self.cfg
-        seed = cfg.seed + 7919 * self.restarts + 1_000_003 * rebuild
-        kw = {"frames_per_batch": cfg.steps_per_batch * cfg.num_envs, "total_frames": -1}
+        # The curriculum stage of the next batch (``cfg.mix``); each turn has its own worlds.
+        turn, scenario, n = cfg.stage_at(self.batches_done)
+        seed = cfg.seed + 7919 * self.restarts + 1_000_003 * rebuild + 15_485_863 * turn
+        steps = cfg.steps_for(n)
+        kw = {"frames_per_batch": steps * cfg.num_envs, "total_frames": -1}
         if cfg.collector == "sync":
-            env = make_train_env(cfg, self.formulation, seed)
+            env = make_train_env(cfg, self.formulation, seed, scenario, n)
             return Collector(env, self.policy.pipeline, auto_register_policy_transforms=False, **kw)
-        make = [functools.partial(make_train_env, cfg, self.formulation, seed + 104729 * w)
+        make = [functools.partial(make_train_env, cfg, self.formulation, seed + 104729 * w,
+                                  scenario, n)
                 for w in range(cfg.workers)]
         # Each worker collects frames_per_batch / workers; one thread per worker on 2 cores.
-        kw["frames_per_batch"] = cfg.steps_per_batch * cfg.num_envs * cfg.workers
+        kw["frames_per_batch"] = steps * cfg.num_envs * cfg.workers
         if cfg.collector == "ray":
             return make_ray_collector(make, self.policy.pipeline, cfg, **kw)
 
@@ -364,7 +386,10 @@ class PPOModule(pl.LightningModule):
     def train_dataloader(self):
         from torch.utils.data import DataLoader
 
-        self._dataset = CollectorDataset(self.make_collector, stall_s=self.cfg.collect_timeout_s)
+        stage_of = ((lambda: self.cfg.stage_at(self.batches_done)[0]) if self.cfg.mix.strip()
+                    else None)
+        self._dataset = CollectorDataset(self.make_collector, stall_s=self.cfg.collect_timeout_s,
+                                         stage_of=stage_of)
         return DataLoader(self._dataset, batch_size=None, collate_fn=lambda x: x)
 
     def transfer_batch_to_device(self, batch, device, dataloader_idx):
@@ -489,6 +514,7 @@ class PPOModule(pl.LightningModule):
             "time/collect_s": t_collected - (now - dt) if dt else 0.0, "time/ppo_s": t_ppo,
             "time/wall_s": self.wall_s,
             "train/collector_restarts": float(self._dataset.rebuilds),
+            "train/n_robots": float(batch.get(K.ACTIVE).shape[-2]),
         })
         if stats["returns"]:
             metrics["train/episode_return"] = sum(stats["returns"]) / len(stats["returns"])
