@@ -383,14 +383,14 @@ class ParkedDetour:
         plans_round = stopped[:, None, :] if known is None else known & stopped[:, None, :]
         hi = self.lo + self.cell * (self.size - 1)
         starts = [pos] if line_start is None else [pos, line_start]
+        discs = None if obstacle_polys is None else self._obstacle_discs(obstacle_polys)
         near = np.zeros(active.shape, dtype=bool)
         for a in starts:
             near |= ((a < self.lo) | (a > hi) | (goal < self.lo) | (goal > hi)).any(-1)
             gap = self._segment_gap(a, goal, centre, r)  # (B, N, N)
             near |= (plans_round & (gap < reach[..., None])).any(-1)
-            if obstacle_polys is not None:
-                oc, orad = self._obstacle_discs(obstacle_polys)
-                near |= (self._segment_gap(a, goal, oc, orad) < reach[..., None]).any(-1)
+            if discs is not None:
+                near |= (self._segment_gap(a, goal, *discs) < reach[..., None]).any(-1)
         return near & active
 
     @staticmethod

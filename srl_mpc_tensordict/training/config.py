@@ -291,9 +291,8 @@ class TrainConfig:
 
     @property
     def total_batches(self) -> int:
-        """PPO batches until ``frames`` (following the curriculum of ``mix``)."""
-        if not self.mix.strip():
-            return -(-self.frames // self.robot_frames_per_batch)
+        """PPO batches until ``frames`` (following the curriculum of ``mix``; without one, its
+        single stage: ceil(frames / robot_frames_per_batch))."""
         per = [(self.steps_for(n) * self.num_envs * n * self.collector_processes, k)
                for _, n, k in self.stages()]
         cycle_frames, cycle_batches = sum(f * k for f, k in per), sum(k for _, k in per)

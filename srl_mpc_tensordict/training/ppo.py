@@ -450,10 +450,12 @@ class PPOModule(pl.LightningModule):
                 idx = perm[i * mb:(i + 1) * mb]
                 if idx.numel() == 0:
                     idx = perm[:1]
-                out = self.loss(data[idx])
+                mb = data[idx]
+                out = self.loss(mb)
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
                 if self._anchor:
-                    out["kl_to_init"] = self.kl_to_anchor(data[idx])
+                    # (the loss keeps no loc / scale in ``mb``: the actor head runs again here)
+                    out["kl_to_init"] = self.kl_to_anchor(mb)
                     total = total + cfg.kl_to_init * out["kl_to_init"]
                 opt.zero_grad()
                 self.manual_backward(total)
@@ -471,7 +473,7 @@ class PPOModule(pl.LightningModule):
 
         Both policies are TanhNormals with the same bounds, i.e. the same bijection of their
         pre-tanh Gaussians, and a KL divergence is unchanged by a bijection: so it is the closed
-        form of the two diagonal Gaussians (``tests/test_training.py`` checks it against a Monte
+        form of the two diagonal Gaussians (``tests/test_policy.py`` checks it against a Monte
         Carlo estimate on the TanhNormals)."""
         (anchor,) = self._anchor
         gsf, own = data.get(K.OBS_GSF), data.get(K.OBS_SELF)
