@@ -450,12 +450,12 @@ class PPOModule(pl.LightningModule):
                 idx = perm[i * mb:(i + 1) * mb]
                 if idx.numel() == 0:
                     idx = perm[:1]
-                mb = data[idx]
-                out = self.loss(mb)
+                minibatch = data[idx]
+                out = self.loss(minibatch)
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
                 if self._anchor:
-                    # (the loss keeps no loc / scale in ``mb``: the actor head runs again here)
-                    out["kl_to_init"] = self.kl_to_anchor(mb)
+                    # (the loss keeps no loc / scale in the minibatch: the actor runs again here)
+                    out["kl_to_init"] = self.kl_to_anchor(minibatch)
                     total = total + cfg.kl_to_init * out["kl_to_init"]
                 opt.zero_grad()
                 self.manual_backward(total)
