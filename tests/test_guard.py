@@ -435,3 +435,30 @@ def test_noise_filter_changes_nothing_without_noise_and_shrinks_the_error_with_i
     assert ratio == pytest.approx((0.3 / 1.7) ** 0.5, abs=0.06), ratio
     with pytest.raises(ValueError, match="noise_filter=0"):
         BrakeGuard(LIM, noise_filter=0.0)
+
+
+def test_pair_filter_keeps_every_pair_the_per_step_broad_phase_finds():
+    """``BrakeGuard.pairs_within`` drops a pair only if no step of the robot's "go, then brake"
+    trajectory and no step of any hypothesis of the other pass the per-step swept-disc test
+    (random-walk trajectories, gaps round the pairs' distances, so both answers occur)."""
+    from srl_mpc_tensordict.geometry.ccd import swept_discs_near
+
+    g = torch.Generator().manual_seed(0)
+    b, n, h, steps = 3, 12, 10, 9
+    start = 10 * torch.rand(b, n, 1, 2, generator=g, dtype=torch.float64)
+    walk = lambda *s: torch.cat([torch.zeros(*s, 1, 2, dtype=torch.float64), torch.cumsum(
+        0.1 * torch.randn(*s, steps, 2, generator=g, dtype=torch.float64), -2)], -2)
+    ego = torch.cat([start + walk(b, n), torch.zeros(b, n, steps + 1, 1, dtype=torch.float64)], -1)
+    hyps = torch.cat([start + 0.3 * torch.randn(h, b, n, 1, 2, generator=g, dtype=torch.float64)
+                      + walk(h, b, n), torch.zeros(h, b, n, steps + 1, 1, dtype=torch.float64)], -1)
+    r = 0.1 + 0.3 * torch.rand(b, n, generator=g, dtype=torch.float64)
+    kept = dropped = 0
+    for gap in (0.0, 0.5, 1.0, 2.0):
+        full = swept_discs_near(ego[:, :, None, :-1, :2], ego[:, :, None, 1:, :2],
+                                r[:, :, None, None], hyps[:, :, None, :, :-1, :2],
+                                hyps[:, :, None, :, 1:, :2], r[:, None, :, None], gap)
+        needed = full.any(-1).any(0)  # (B, N, N)
+        within = BrakeGuard.pairs_within(ego, hyps, r, gap)
+        assert not (needed & ~within).any()
+        kept, dropped = kept + int(needed.sum()), dropped + int((~within).sum())
+    assert kept > 0 and dropped > 0

@@ -210,8 +210,8 @@ class BrakeGuard(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ prediction
     def _rollout(self, s0, controls, goal, stopped) -> torch.Tensor:
-        """States ``(B, N, S+1, 3)`` for k = 0..S under ``controls`` ``(S, B, N, 2)`` (applied
-        controls). A robot is frozen once stopped, and from the first state inside its goal
+        """States ``(..., S+1, 3)`` for k = 0..S under ``controls`` ``(S, ..., 2)`` (applied
+        controls; ``...`` is (B, N) or (H, B, N)). A robot is frozen once stopped, and from the first state inside its goal
         region on where ``goal`` is given."""
         dt = self.limits.dt_s
         states, s = [s0], s0
@@ -295,10 +295,13 @@ class BrakeGuard(TensorDictModuleBase):
         lead = int(lead_steps)
         # The neighbours' hypotheses from what is sensed now: hold a control near the last
         # velocity for lead + 1 steps and then brake, or brake now; all from time K on.
-        plans = [self._braking(u, self.n_steps, hold=lead) for u in self._neighbor_controls(vel)]
-        plans.append(self._braking(brake_step(vel, lim), lead + self.n_steps))
-        hyps = [self._rollout(state, u, None, stopped)[:, :, lead:lead + self.n_steps + 1]
-                for u in plans]
+        # All H hypotheses in one rollout: controls (S, H, B, N, 2) → states (H, B, N, S+1, 3).
+        plans = torch.cat([self._braking(torch.stack(self._neighbor_controls(vel)), self.n_steps,
+                                         hold=lead),
+                           self._braking(brake_step(vel, lim), lead + self.n_steps)[:, None]], 1)
+        h = plans.shape[1]
+        hyps = self._rollout(state.expand(h, -1, -1, -1), plans, None,
+                             stopped.expand(h, -1, -1))[..., lead:lead + self.n_steps + 1, :]
         seen = sensed_robots(state[..., :2], foot.norm(dim=-1).amax(-1), self.sensing_range_m)
         margin = torch.full((b,), self.margin_m, dtype=torch.float64)
         if self.noise_k > 0:
@@ -346,31 +349,54 @@ class BrakeGuard(TensorDictModuleBase):
         return (foot[bi, i], ov[bi, j], ego[bi, i, k], ego[bi, i, k + 1], zero, zero, bi * n + i,
                 torch.full((len(bi),), self.margin_m, dtype=torch.float64))  # the exact map
 
+    @staticmethod
+    def pairs_within(ego: torch.Tensor, hyps: torch.Tensor, r: torch.Tensor,
+                     gap: float) -> torch.Tensor:
+        """(B, N, N) bool: pairs (i, j) for which some step of ``ego`` (B, N, L+1, 3) and some
+        step of some hypothesis ``hyps`` (H, B, N, L+1, 3) may pass the broad phase
+        (``swept_discs_near`` with bounding radii ``r`` (B, N) [m] and ``gap`` [m]); False
+        only where none can.
+
+        Every step's swept disc of a body lies in the disc about one point of its trajectory of
+        radius footprint + its farthest state from there + half its longest chord (a chord's
+        midpoint is no farther than its farther end), over all its steps and hypotheses. A pair
+        whose two such discs keep ``gap`` apart has no step that comes within it
+        (``tests/test_guard.py`` checks it against the per-step broad phase).
+        """
+        p_e, p_h = ego[:, :, 0, :2], hyps[0, :, :, 0, :2]  # (B, N, 2): the discs' centres
+        e0, e1 = ego[:, :, :-1, :2], ego[:, :, 1:, :2]
+        h0, h1 = hyps[..., :-1, :2], hyps[..., 1:, :2]
+        reach_e = ((ego[..., :2] - p_e[:, :, None]).norm(dim=-1).amax(-1)
+                   + 0.5 * (e1 - e0).norm(dim=-1).amax(-1))
+        reach_h = ((hyps[..., :2] - p_h[:, :, None]).norm(dim=-1).amax(-1).amax(0)
+                   + 0.5 * (h1 - h0).norm(dim=-1).amax(-1).amax(0))
+        dist = torch.cdist(p_e, p_h, compute_mode="donot_use_mm_for_euclid_dist")
+        return dist - (r + reach_e)[:, :, None] - (r + reach_h)[:, None, :] <= gap + 1e-6
+
     def _unsafe(self, td, foot, ego, hyps, active, seen, margin) -> torch.Tensor:
         """(B, N) bool: A_i (``ego`` (B, N, L+1, 3)) comes within the margin of a sensed robot's
-        hypothesis (``hyps``: (B, N, L+1, 3) each) at an instant k = 1..L, touches one between
-        two instants, or does either with an obstacle part."""
+        hypothesis (``hyps``: (H, B, N, L+1, 3), one row per hypothesis) at an instant
+        k = 1..L, touches one between two instants, or does either with an obstacle part."""
         b, n = ego.shape[:2]
         m = float(margin.max())  # the broad phase uses the largest row margin
         r = foot.norm(dim=-1).amax(-1)  # (B, N) bounding disc about the reference point
         unsafe = torch.zeros(b, n, dtype=torch.bool)
         e0, e1 = ego[:, :, :-1, :2], ego[:, :, 1:, :2]  # (B, N, L, 2) each step's chord
-        mask = active[:, :, None, None] & seen[..., None]
-        mask &= ~torch.eye(n, dtype=torch.bool)[None, :, :, None]
-        body_a, body_b, a0, a1, c0, c1, rows, thr = [], [], [], [], [], [], [], []
-        for tr in hyps:
-            near = swept_discs_near(e0[:, :, None], e1[:, :, None], r[:, :, None, None],
-                                    tr[:, None, :, :-1, :2], tr[:, None, :, 1:, :2],
-                                    r[:, None, :, None], m + self.tol_m) & mask
-            bi, i, j, k = near.nonzero().unbind(-1)
-            body_a.append(foot[bi, i])
-            body_b.append(foot[bi, j])
-            a0.append(ego[bi, i, k])
-            a1.append(ego[bi, i, k + 1])
-            c0.append(tr[bi, j, k])
-            c1.append(tr[bi, j, k + 1])
-            rows.append(bi * n + i)
-            thr.append(margin[bi])
+        gap = m + self.tol_m
+        pairs = active[:, :, None] & seen & ~torch.eye(n, dtype=torch.bool)[None]
+        pairs &= self.pairs_within(ego, hyps, r, gap)
+        pb, pi, pj = pairs.nonzero().unbind(-1)  # (P,) in (world, i, j) order
+        # The broad phase over every hypothesis and step of those pairs: (H, P, L). Its
+        # candidates come in the order (hypothesis, world, i, j, step).
+        h0, h1 = hyps[..., :-1, :2], hyps[..., 1:, :2]
+        near = swept_discs_near(e0[pb, pi][None], e1[pb, pi][None], r[pb, pi][None, :, None],
+                                h0[:, pb, pj], h1[:, pb, pj], r[pb, pj][None, :, None], gap)
+        hi, p, k = near.nonzero().unbind(-1)
+        bi, i, j = pb[p], pi[p], pj[p]
+        body_a, body_b = [foot[bi, i]], [foot[bi, j]]
+        a0, a1 = [ego[bi, i, k]], [ego[bi, i, k + 1]]
+        c0, c1 = [hyps[hi, bi, j, k]], [hyps[hi, bi, j, k + 1]]
+        rows, thr = [bi * n + i], [margin[bi]]
         obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
             for out, x in zip((body_a, body_b, a0, a1, c0, c1, rows, thr),
