@@ -290,17 +290,27 @@ class ParkedDetour:
         i, j = np.moveaxis(self._cells(xy), -1, 0)
         return clear[i, j]
 
-    def _blocked(self, clear: np.ndarray, start: np.ndarray, ends: np.ndarray, thr) -> np.ndarray:
+    def _blocked(self, clear, start: np.ndarray, ends: np.ndarray, thr,
+                 which: np.ndarray | None = None) -> np.ndarray:
         """(E,) whether the segments start[e] → ends[e] dip below min(thr, clearance at either
         end) (``start`` (2,) or (E, 2), ``thr`` scalar or (E,)). Each segment is sampled every
-        half cell from its start, independently of the others."""
+        half cell from its start, independently of the others. ``clear`` is one clearance map,
+        or a list of maps with ``which`` (E,) the map of each segment."""
         start = np.broadcast_to(start, ends.shape)
         seg = ends - start
         length = np.linalg.norm(seg, axis=-1)
         step = 0.5 * self.cell
         k = np.arange(int(np.ceil(length.max(initial=0.0) / step)) + 1)
         t = np.minimum(k[None, :] * step / np.maximum(length, 1e-12)[:, None], 1.0)  # (E, S)
-        c = self._sample(clear, start[:, None, :] + t[..., None] * seg[:, None, :])
+        xy = start[:, None, :] + t[..., None] * seg[:, None, :]
+        if which is None:
+            c = self._sample(clear, xy)
+        else:
+            i, j = np.moveaxis(self._cells(xy), -1, 0)
+            c = np.empty(i.shape)
+            for m in np.unique(which):
+                rows = np.nonzero(which == m)[0]
+                c[rows] = clear[m][i[rows], j[rows]]
         floor = np.minimum(np.asarray(thr, dtype=np.float64).reshape(-1, 1),
                            np.minimum(c[:, :1], c[:, -1:]))
         # Half a cell of slack: the sampled clearance is a nearest-cell value.
@@ -335,6 +345,7 @@ class ParkedDetour:
         used = np.zeros(active.shape, dtype=bool)
         near = self._near_static(pos, goal, radius, active, stopped, robot_vertices,
                                  obstacle_polys, line_start, known)
+        jobs = []  # (world, stopped set, robots): each robot plans round its world's set
         for bi in range(self.b) if worlds is None else worlds:
             idx_all = np.nonzero(active[bi])[0]
             if known is None:
@@ -359,7 +370,10 @@ class ParkedDetour:
                 if key not in clears:
                     obst = None if obstacle_polys is None else obstacle_polys[bi]
                     clears[key] = self._clearance(bi, mask, robot_vertices[bi], obst)
-                self._aim_group(bi, key, idx, pos, goal, radius, line_start, aim, target, used)
+                if np.isfinite(clears[key]).any():
+                    jobs.append((bi, key, idx))
+        if jobs:
+            self._aim_jobs(jobs, pos, goal, radius, line_start, aim, target, used)
         return aim, target, used
 
     def _near_static(self, pos, goal, radius, active, stopped, robot_vertices, obstacle_polys,
@@ -376,7 +390,7 @@ class ParkedDetour:
         grid (whose samples are clamped onto it) always count as near.
         """
         half = 0.5 * self.cell
-        thr = half * np.ceil((radius + self.margin) / half - 1e-9)  # as in ``_aim_group``
+        thr = half * np.ceil((radius + self.margin) / half - 1e-9)  # as in ``_aim_jobs``
         reach = thr + (math.sqrt(0.5) + 0.5) * self.cell + 1e-6  # (B, N)
         centre = robot_vertices.mean(-2)  # (B, N, 2)
         r = np.linalg.norm(robot_vertices - centre[..., None, :], axis=-1).max(-1)  # (B, N)
@@ -421,36 +435,41 @@ class ParkedDetour:
         self._odiscs = (obstacle_polys, *out)
         return out
 
-    def _aim_group(self, bi, key, idx, pos, goal, radius, line_start, aim, target, used) -> None:
-        """``aim`` for the robots ``idx`` of world ``bi`` that plan round the same stopped set
-        ``key`` (writes ``aim``, ``target`` and ``used`` in place)."""
-        clear = self._clears[bi][key]
-        if not np.isfinite(clear).any():
-            return
+    def _aim_jobs(self, jobs, pos, goal, radius, line_start, aim, target, used) -> None:
+        """``aim`` for the robots of every job (world ``bi``, stopped set ``key``, robots
+        ``idx``), each robot on its own world's map of that set (writes ``aim``, ``target`` and
+        ``used`` in place). The sight checks of all jobs go through one ``_blocked`` call per
+        stage (each segment is sampled on its own map, so this is the per-robot answer)."""
+        maps = [self._clears[bi][key] for bi, key, _ in jobs]
+        which = np.concatenate([np.full(idx.size, m) for m, (_, _, idx) in enumerate(jobs)])
+        bis = np.concatenate([np.full(idx.size, bi) for bi, _, idx in jobs])
+        ids = np.concatenate([idx for _, _, idx in jobs])
+        keys = [key for _, key, idx in jobs for _ in range(idx.size)]
         # Quantised to half a cell, so a d_safe that drifts does not re-plan every step.
         half = 0.5 * self.cell
-        thr = half * np.ceil((radius[bi, idx] + self.margin) / half - 1e-9)
-        goals = goal[bi, idx].copy()
+        thr = half * np.ceil((radius[bis, ids] + self.margin) / half - 1e-9)
+        goals = goal[bis, ids].copy()
         if self.goal_shift_m > 0:
-            for e, i in enumerate(idx):
-                goals[e] = self._shift_goal(clear, goal[bi, i], float(thr[e]))
-            shifted = (goals != goal[bi, idx]).any(-1)
-            target[bi, idx] = goals
-            aim[bi, idx] = goals
-            used[bi, idx] |= shifted
+            for e in range(ids.size):
+                goals[e] = self._shift_goal(maps[which[e]], goal[bis[e], ids[e]], float(thr[e]))
+            shifted = (goals != goal[bis, ids]).any(-1)
+            target[bis, ids] = goals
+            aim[bis, ids] = goals
+            used[bis, ids] |= shifted
+        ps = pos[bis, ids]
         if line_start is None:
-            blocked = self._blocked(clear, pos[bi, idx], goals, thr)
+            blocked = self._blocked(maps, ps, goals, thr, which)
         else:  # both lines in one call (each segment is sampled on its own)
-            both = self._blocked(clear, np.concatenate([pos[bi, idx], line_start[bi, idx]]),
-                                 np.concatenate([goals, goals]), np.concatenate([thr, thr]))
-            blocked = both[:idx.size] | both[idx.size:]
+            both = self._blocked(maps, np.concatenate([ps, line_start[bis, ids]]),
+                                 np.concatenate([goals, goals]), np.concatenate([thr, thr]),
+                                 np.concatenate([which, which]))
+            blocked = both[:ids.size] | both[ids.size:]
         es = np.nonzero(blocked)[0]
         if not es.size:
             return
-        fields = [self._field(bi, idx[e], key, goals[e], float(thr[e]), pos[bi, idx[e]])
-                  for e in es]
-        aim[bi, idx[es]] = self._aim_many(fields, clear, pos[bi, idx[es]], goals[es], thr[es])
-        used[bi, idx[es]] = True
+        fields = [self._field(bis[e], ids[e], keys[e], goals[e], float(thr[e]), ps[e]) for e in es]
+        aim[bis[es], ids[es]] = self._aim_many(fields, maps, ps[es], goals[es], thr[es], which[es])
+        used[bis[es], ids[es]] = True
 
     def _shift_goal(self, clear: np.ndarray, g: np.ndarray, thr: float) -> np.ndarray:
         """A goal closer than ``thr`` to the static set moves, by at most ``goal_shift_m``, to
@@ -472,44 +491,53 @@ class ParkedDetour:
         best = np.nonzero(c >= c.max() - 1e-12)[0]
         return pts[best[np.argmin(off[best])]]
 
-    def _aim_many(self, preds: list, clear: np.ndarray, ps: np.ndarray, gs: np.ndarray,
-                  thrs: np.ndarray) -> np.ndarray:
-        """(E, 2) aim points of E robots of one world at ``ps`` heading for ``gs`` with needed
-        clearances ``thrs``, each along its own field ``preds[e]``: the farthest point of the
-        first ``lookahead_m`` of its path that is in sight.
+    def _aim_many(self, preds: list, clear, ps: np.ndarray, gs: np.ndarray, thrs: np.ndarray,
+                  which: np.ndarray | None = None) -> np.ndarray:
+        """(E, 2) aim points of E robots at ``ps`` heading for ``gs`` with needed clearances
+        ``thrs``, each along its own field ``preds[e]``: the farthest point of the first
+        ``lookahead_m`` of its path that is in sight (on map ``clear``, or ``clear[which[e]]``).
 
         The sight checks of all robots go through one ``_blocked`` call per stage (each segment
         is sampled on its own, so this is the per-robot answer)."""
         out = gs.copy()
-        paths, rows = [], []
         steps = int(np.ceil(self.lookahead / self.cell))
-        for e, pred in enumerate(preds):
-            ci, cj = self._cells(ps[e])
-            node = int(ci * self.size + cj)
-            path = []
-            for _ in range(steps):
-                node = int(pred[node])
-                if node < 0:  # the goal cell (or cut off, which the finite costs rule out)
-                    break
-                path.append(node)
-            if not path:
-                continue
-            cells = np.array(path)
+        e_all = len(preds)
+        ci, cj = np.moveaxis(self._cells(ps), -1, 0)
+        gi, gj = np.moveaxis(self._cells(gs), -1, 0)
+        # Every robot's path, traced along its own predecessors in one array pass per step: a
+        # robot stops at the goal cell (−9999, or cut off, which the finite costs rule out).
+        stack = np.stack(preds)  # (E, size²)
+        rows_e = np.arange(e_all)
+        node = ci * self.size + cj
+        nodes = np.empty((e_all, steps), dtype=np.int64)
+        alive = np.ones(e_all, dtype=bool)
+        lengths = np.zeros(e_all, dtype=np.int64)
+        for k in range(steps):
+            nxt = np.where(alive, stack[rows_e, np.where(alive, node, 0)], -1)
+            alive &= nxt >= 0
+            node = np.where(alive, nxt, node)
+            nodes[:, k] = node
+            lengths += alive
+            if not alive.any():
+                break
+        rows = np.nonzero(lengths > 0)[0]
+        if not rows.size:
+            return out
+        paths = []
+        for e in rows:
+            cells = nodes[e, :lengths[e]]
             pts = (self.lo + self.cell * np.stack([cells // self.size, cells % self.size], -1)
                    ).astype(np.float64)
-            gi, gj = self._cells(gs[e])
-            if path[-1] == gi * self.size + gj:
+            if cells[-1] == gi[e] * self.size + gj[e]:
                 pts[-1] = gs[e]
             paths.append(pts)
-            rows.append(e)
-        if not rows:
-            return out
-        rows = np.array(rows)
+        sub = None if which is None else which[rows]
         # The farthest path point in sight; none in sight (the robot is in a corner of the
         # margin): half a metre along the path, which itself keeps out of the margin. The
         # farthest points alone are checked first: in open space they are in sight, and the
         # answer is the same as checking every point.
-        far_blocked = self._blocked(clear, ps[rows], np.stack([q[-1] for q in paths]), thrs[rows])
+        far_blocked = self._blocked(clear, ps[rows], np.stack([q[-1] for q in paths]), thrs[rows],
+                                    sub)
         for r, pts in zip(rows[~far_blocked], [q for q, b in zip(paths, far_blocked) if not b]):
             out[r] = pts[-1]
         again = np.nonzero(far_blocked)[0]
@@ -517,7 +545,8 @@ class ParkedDetour:
             counts = [len(paths[a]) for a in again]
             starts = np.repeat(ps[rows[again]], counts, axis=0)
             free = ~self._blocked(clear, starts, np.concatenate([paths[a] for a in again]),
-                                  np.repeat(thrs[rows[again]], counts))
+                                  np.repeat(thrs[rows[again]], counts),
+                                  None if sub is None else np.repeat(sub[again], counts))
             for a, f in zip(again, np.split(free, np.cumsum(counts)[:-1])):
                 pts = paths[a]
                 k = int(np.nonzero(f)[0].max()) if f.any() else min(len(pts), self._near) - 1
