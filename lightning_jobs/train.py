@@ -74,7 +74,7 @@ def main(argv=None):
     from srl_mpc_tensordict.evaluation.tables import results_markdown
     from srl_mpc_tensordict.policy import save_policy_checkpoint
     from srl_mpc_tensordict.tracking import artifact_root, get_experiment_id, tracking_uri
-    from srl_mpc_tensordict.training.artifacts import validate
+    from srl_mpc_tensordict.training.artifacts import pooled_summary, validate
     from srl_mpc_tensordict.training.ppo import PPOModule
     from srl_mpc_tensordict.training.stopping import GracefulStop
 
@@ -115,18 +115,30 @@ def main(argv=None):
                                       module.param_space, summary=summary, config=cfg.to_dict())
 
     def on_validate(mod, record: bool = False):
-        res = validate(mod, record=record)
-        s = res.summary
+        results = validate(mod, record=record)
+        s = pooled_summary(results)  # one cell: that cell's own figures
         last_val.clear()
         last_val.update({k: s[k] for k in ("success", "collision", "timeout", "speed_mean",
                                            "time_mean", "episodes", "seed", "robots")})
-        logger.log_metrics({f"val/{k}": float(s[k]) for k in ("success", "collision", "timeout",
-                                                               "speed_mean", "time_mean")},
-                           step=mod.batches_done)
-        client.log_text(rid, results_markdown([s]), f"validation/batch_{mod.batches_done:06d}.md")
+        metrics = {f"val/{k}": float(s[k]) for k in ("success", "collision", "timeout",
+                                                      "speed_mean", "time_mean")}
+        if len(results) > 1:  # each cell on its own as well, e.g. val/traffic_N15/success
+            for r in results:
+                cell = f"val/{r.summary['scenario']}_N{r.summary['robots']}"
+                metrics.update({f"{cell}/{k}": float(r.summary[k])
+                                for k in ("success", "collision", "timeout")})
+            last_val["cells"] = [{k: r.summary[k] for k in ("scenario", "robots", "episodes",
+                                                            "success", "collision", "timeout")}
+                                 for r in results]
+        logger.log_metrics(metrics, step=mod.batches_done)
+        client.log_text(rid, results_markdown([r.summary for r in results]),
+                        f"validation/batch_{mod.batches_done:06d}.md")
+        cells = ", ".join(f"{r.summary['scenario']} N={r.summary['robots']}: "
+                          f"{r.summary['success']:.0f}/{r.summary['collision']:.0f}/"
+                          f"{r.summary['timeout']:.0f}" for r in results)
         print(f"\n[val @ {mod.frames_done:,} frames] success/collision/timeout = "
               f"{s['success']:.0f}/{s['collision']:.0f}/{s['timeout']:.0f} % "
-              f"(N={cfg.val_robots}, {cfg.val_episodes} episodes, seed {cfg.val_seed})")
+              f"({cells}; {s['episodes']} episodes, seed {cfg.val_seed})")
         # Every validated policy is kept (≈ 55 kB each), so candidates can be re-evaluated later
         # on more episodes instead of trusting one noisy validation.
         validated = export(out / "validated" / f"policy_batch{mod.batches_done:06d}.pt")
@@ -134,7 +146,7 @@ def main(argv=None):
         if s["success"] >= mod.best_val_success:
             mod.best_val_success = float(s["success"])
             client.log_artifact(rid, str(export(out / "best_policy.pt")), "policy")
-        return res
+        return results[0]
 
     module.val_callback = on_validate
     steps_per_batch = cfg.epochs * module.n_minibatches  # optimizer steps (Lightning global_step)

@@ -129,3 +129,20 @@ def test_mix_scenarios_are_the_generated_scenarios():
     from srl_mpc_tensordict.training.config import TRAIN_SCENARIOS
 
     assert set(TRAIN_SCENARIOS) == set(SCENARIOS) - {"custom"}
+
+
+def test_validation_cells_default_to_one_cell_and_parse_a_list():
+    assert TrainConfig(val_robots=9, val_episodes=5).validation_cells() == [("random_polygon", 9, 5)]
+    cfg = TrainConfig(val_cells="random_polygon:40:12, traffic:15:6")
+    assert cfg.validation_cells() == [("random_polygon", 40, 12), ("traffic", 15, 6)]
+
+
+@pytest.mark.parametrize("cells, match", [
+    ("random:6:2", "scenario 'random' is unknown; allowed"),
+    ("random_polygon:6", "must be 'scenario:N:episodes'"),
+    ("random_polygon:5:0", "needs N >= 1 and episodes >= 1"),
+    ("traffic:x:4", "needs whole numbers"),
+])
+def test_bad_validation_cells_are_refused(cells, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(val_cells=cells)

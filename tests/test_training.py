@@ -254,3 +254,30 @@ def test_one_stop_delivered_twice_is_one_request_and_a_later_signal_stops_at_onc
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+
+
+def test_validation_on_several_cells_logs_each_and_selects_on_all_their_episodes(tmp_path):
+    """``--val-cells``: each cell's success is logged on its own, and ``val/success`` (which
+    picks ``best_policy.pt``) is the success over all the cells' episodes."""
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cmd = [sys.executable, str(ROOT / "lightning_jobs" / "train.py"), "--frames", "200",
+           "--frames-per-batch", "100", "--minibatch", "100", "--num-envs", "2", "--n-robots",
+           "3", "--collector", "sync", "--val-every", "1", "--val-first", "0",
+           "--val-cells", "random_polygon:3:2,circular:4:1", "--threads", "1", "--out-dir",
+           str(tmp_path / "out"), "--tracking-uri", uri, "--experiment", "val-cells"]
+    done = subprocess.run(cmd, cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "random_polygon N=3:" in done.stdout and "circular N=4:" in done.stdout
+    client = mlflow.tracking.MlflowClient(uri)
+    run = client.search_runs([client.get_experiment_by_name("val-cells").experiment_id])[0]
+    hist = lambda key: {m.step: m.value for m in client.get_metric_history(run.info.run_id, key)}
+    pooled = hist("val/success")
+    a, b = hist("val/random_polygon_N3/success"), hist("val/circular_N4/success")
+    assert pooled and set(pooled) == set(a) == set(b)
+    for step in pooled:
+        assert pooled[step] == pytest.approx((2 * a[step] + 1 * b[step]) / 3)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [c["scenario"] for c in summary["validation"]["cells"]] == ["random_polygon", "circular"]

@@ -19,20 +19,35 @@ def deploy_controller(module):
     return deployed_controller(module.policy, module.formulation, module.param_space)
 
 
-def validate(module, record: bool = False):
-    """Evaluate the current policy on ``val_episodes`` worlds of its own seed family."""
+def validate(module, record: bool = False) -> list:
+    """Evaluate the current policy on each validation cell (``TrainConfig.validation_cells``:
+    scenario, N, episodes), on its own seed family; one evaluation result per cell, the first
+    with a recorded episode when ``record``."""
 
     cfg = module.cfg
     was_training = module.networks.training
     module.networks.eval()
     try:
-        res = evaluate(deploy_controller(module), scenario=cfg.scenario, n_robots=cfg.val_robots,
-                       episodes=cfg.val_episodes, seed=cfg.val_seed,
-                       num_envs=min(cfg.val_episodes, 16), record=[0] if record else None,
-                       progress=False)
+        out = []
+        for c, (scenario, n, episodes) in enumerate(cfg.validation_cells()):
+            out.append(evaluate(deploy_controller(module), scenario=scenario, n_robots=n,
+                                episodes=episodes, seed=cfg.val_seed,
+                                num_envs=min(episodes, 16),
+                                record=[0] if record and c == 0 else None, progress=False))
     finally:
         module.networks.train(was_training)
-    return res
+    return out
+
+
+def pooled_summary(results: list) -> dict:
+    """The validation cells' summaries pooled over all their episodes: success / collision /
+    timeout [%] and the means of speed and time, each weighted by the cell's episodes."""
+    total = sum(r.summary["episodes"] for r in results)
+    out = {"episodes": total, "seed": results[0].summary["seed"],
+           "robots": "+".join(str(r.summary["robots"]) for r in results)}
+    for k in ("success", "collision", "timeout", "speed_mean", "time_mean"):
+        out[k] = sum(float(r.summary[k]) * r.summary["episodes"] for r in results) / total
+    return out
 
 
 HEAD_ON_PAIR = [

@@ -59,6 +59,11 @@ class TrainConfig:
             stopped run has results in MLflow (0 = only every ``val_every``); val_episodes, val_robots,
             val_seed: validation episodes on their own seed family (a validation family, never
                 the paper seed 100, the test family or the training seed).
+        val_cells: validate on several cells at once, ``"scenario:N:episodes,..."`` (e.g.
+            ``"random_polygon:40:12,traffic:15:12"``), each on ``val_seed``; the logged and
+            checkpoint-selecting ``val/success`` is then the success over all their episodes,
+            and each cell is logged on its own too. Empty = one cell (``scenario``,
+            ``val_robots``, ``val_episodes``).
         ckpt_every: Lightning checkpoint every this many batches (resume points).
         collect_timeout_s: watchdog [s]: a collector that gives no batch (or does not take new
             weights) within this time is replaced by a new one, at most 3 times (0 = off).
@@ -124,6 +129,7 @@ class TrainConfig:
     val_episodes: int = 16
     val_robots: int = 15
     val_seed: int = 1000
+    val_cells: str = ""
     ckpt_every: int = 20
     collect_timeout_s: float = 300.0
     out_dir: str = "outputs/train"
@@ -196,6 +202,7 @@ class TrainConfig:
         except ValueError as err:
             raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen: {err}") from None
         self.stages()  # a malformed mix is refused here
+        self.validation_cells()  # and malformed validation cells
         try:
             self.reward_config()
         except ValueError as err:
@@ -239,6 +246,33 @@ class TrainConfig:
             if n < 1 or k < 1:
                 raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} needs "
                                  "N >= 1 and batches >= 1")
+            out.append((name, n, k))
+        return out
+
+    def validation_cells(self) -> list[tuple[str, int, int]]:
+        """The validation cells as (scenario, N, episodes): ``val_cells``, or the one cell
+        (``scenario``, ``val_robots``, ``val_episodes``) without it."""
+        if not self.val_cells.strip():
+            return [(self.scenario, self.val_robots, self.val_episodes)]
+        out = []
+        for part in self.val_cells.split(","):
+            fields = [x.strip() for x in part.split(":")]
+            if len(fields) != 3:
+                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
+                                 f"{part.strip()!r} must be 'scenario:N:episodes', e.g. "
+                                 "'random_polygon:40:12'")
+            name, n, k = fields
+            if name not in TRAIN_SCENARIOS:
+                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: scenario {name!r} "
+                                 f"is unknown; allowed: {list(TRAIN_SCENARIOS)}")
+            try:
+                n, k = int(n), int(k)
+            except ValueError:
+                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
+                                 f"{part.strip()!r} needs whole numbers for N and episodes") from None
+            if n < 1 or k < 1:
+                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
+                                 f"{part.strip()!r} needs N >= 1 and episodes >= 1")
             out.append((name, n, k))
         return out
 
@@ -336,7 +370,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
                "reward_world_stall"),
     "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard"),
-    "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "ckpt_every",
+    "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "val_cells",
+            "ckpt_every",
             "out_dir", "tracking_uri", "experiment", "run_name"),
 }
 
