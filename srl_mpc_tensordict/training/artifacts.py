@@ -42,11 +42,12 @@ def validate(module, record: bool = False) -> list:
 def pooled_summary(results: list) -> dict:
     """The validation cells' summaries pooled over all their episodes: success / collision /
     timeout [%] and the means of speed and time, each weighted by the cell's episodes; robots
-    is the one cell's N, or e.g. ``"40+15"``."""
+    is the one cell's N, or e.g. ``"40+15"``. One cell gives its own figures unchanged."""
+    if len(results) == 1:
+        return dict(results[0].summary)
     total = sum(r.summary["episodes"] for r in results)
-    robots = [r.summary["robots"] for r in results]
     out = {"episodes": total, "seed": results[0].summary["seed"],
-           "robots": robots[0] if len(robots) == 1 else "+".join(map(str, robots))}
+           "robots": "+".join(str(r.summary["robots"]) for r in results)}
     for k in ("success", "collision", "timeout", "speed_mean", "time_mean"):
         out[k] = sum(float(r.summary[k]) * r.summary["episodes"] for r in results) / total
     return out

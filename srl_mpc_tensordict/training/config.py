@@ -22,6 +22,32 @@ from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
 TRAIN_SCENARIOS = ("random_polygon", "cross", "nonconvex", "circular", "traffic")
 
 
+def _parse_cells(field: str, value: str, what: str, count: str,
+                 example: str) -> list[tuple[str, int, int]]:
+    """``"scenario:N:count,..."`` (``mix``, ``val_cells``) as (scenario, N, count) triples;
+    a malformed part is refused with the field, the part and what is allowed."""
+    out = []
+    for part in value.split(","):
+        fields = [x.strip() for x in part.split(":")]
+        if len(fields) != 3:
+            raise ValueError(f"TrainConfig: {field}={value!r}: {what} {part.strip()!r} must be "
+                             f"'scenario:N:{count}', e.g. {example!r}")
+        name, n, k = fields
+        if name not in TRAIN_SCENARIOS:
+            raise ValueError(f"TrainConfig: {field}={value!r}: scenario {name!r} is unknown; "
+                             f"allowed: {list(TRAIN_SCENARIOS)}")
+        try:
+            n, k = int(n), int(k)
+        except ValueError:
+            raise ValueError(f"TrainConfig: {field}={value!r}: {what} {part.strip()!r} needs "
+                             f"whole numbers for N and {count}") from None
+        if n < 1 or k < 1:
+            raise ValueError(f"TrainConfig: {field}={value!r}: {what} {part.strip()!r} needs "
+                             f"N >= 1 and {count} >= 1")
+        out.append((name, n, k))
+    return out
+
+
 @dataclass
 class TrainConfig:
     """PPO on the polygon crowd (frames = robot steps).
@@ -228,53 +254,15 @@ class TrainConfig:
         (``scenario``, ``n_robots``) without a mix."""
         if not self.mix.strip():
             return [(self.scenario, self.n_robots, 1)]
-        out = []
-        for part in self.mix.split(","):
-            fields = [x.strip() for x in part.split(":")]
-            if len(fields) != 3:
-                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} must be "
-                                 "'scenario:N:batches', e.g. 'random_polygon:20:50'")
-            name, n, k = fields
-            if name not in TRAIN_SCENARIOS:
-                raise ValueError(f"TrainConfig: mix={self.mix!r}: scenario {name!r} is unknown; "
-                                 f"allowed: {list(TRAIN_SCENARIOS)}")
-            try:
-                n, k = int(n), int(k)
-            except ValueError:
-                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} needs "
-                                 "whole numbers for N and batches") from None
-            if n < 1 or k < 1:
-                raise ValueError(f"TrainConfig: mix={self.mix!r}: stage {part.strip()!r} needs "
-                                 "N >= 1 and batches >= 1")
-            out.append((name, n, k))
-        return out
+        return _parse_cells("mix", self.mix, "stage", "batches", "random_polygon:20:50")
 
     def validation_cells(self) -> list[tuple[str, int, int]]:
         """The validation cells as (scenario, N, episodes): ``val_cells``, or the one cell
         (``scenario``, ``val_robots``, ``val_episodes``) without it."""
         if not self.val_cells.strip():
             return [(self.scenario, self.val_robots, self.val_episodes)]
-        out = []
-        for part in self.val_cells.split(","):
-            fields = [x.strip() for x in part.split(":")]
-            if len(fields) != 3:
-                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
-                                 f"{part.strip()!r} must be 'scenario:N:episodes', e.g. "
-                                 "'random_polygon:40:12'")
-            name, n, k = fields
-            if name not in TRAIN_SCENARIOS:
-                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: scenario {name!r} "
-                                 f"is unknown; allowed: {list(TRAIN_SCENARIOS)}")
-            try:
-                n, k = int(n), int(k)
-            except ValueError:
-                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
-                                 f"{part.strip()!r} needs whole numbers for N and episodes") from None
-            if n < 1 or k < 1:
-                raise ValueError(f"TrainConfig: val_cells={self.val_cells!r}: cell "
-                                 f"{part.strip()!r} needs N >= 1 and episodes >= 1")
-            out.append((name, n, k))
-        return out
+        return _parse_cells("val_cells", self.val_cells, "cell", "episodes",
+                            "random_polygon:40:12")
 
     def stage_at(self, batch: int) -> tuple[int, str, int]:
         """(turn, scenario, N) of the 0-based PPO batch ``batch``; ``turn`` counts the stage
