@@ -86,6 +86,9 @@ class Formulation:
             repeating its last control; last control where no plan exists yet).
         signed_overlap: for overlapping predicted sets report d̄ = Φ(μ̄) < 0 (signed penetration
             along the centre direction) instead of 0.
+        gsf_backend: what computes the GSFs' exact distances: ``"shapely"`` (GEOS) or
+            ``"torch"`` (``geometry.gsf.convex_shortest_diff`` on the vertex tensors; the same
+            up to rounding, ~1e-14 m, and faster).
         detour: re-aim the reference of a robot whose straight line to the goal passes parked
             (or collided) robots or obstacle parts along a grid shortest path round them
             (``guidance/detour.py``; False = literal). With either reference a blocked robot's
@@ -99,6 +102,10 @@ class Formulation:
         detour_goal_shift_m: with ``detour``, a goal closer to a stopped robot than the robot's
             radius + d_safe + margin moves up to this far to where it is clearest, so that the
             reference does not end where d_safe forbids (0 = off; below the 0.3 m arrival radius).
+        detour_keep_path: when the static set grows, a robot keeps its detour path if no cell of
+            the path from where it stands has come within the needed clearance: the path is still
+            a shortest one (costs only rise as the set grows), so only its ties may differ from a
+            new search, which is skipped (False = search again on every change).
 
     MPC side (the QP ``SRLMPCModule`` solves):
         n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
@@ -171,11 +178,13 @@ class Formulation:
     ref_turn_cap: bool = _option(False, ("reference",))
     nominal: str = _option("last_control", ("perception",))
     signed_overlap: bool = _option(False, ("perception",))
+    gsf_backend: str = _option("shapely", ("perception",))
     detour: bool = _option(True, ("detour",), literal=False)
     detour_margin_m: float = _option(0.1, ("detour",))
     detour_lookahead_m: float = _option(3.0, ("detour",))
     detour_replan_m: float = _option(0.1, ("detour",), literal=0.0)
     detour_goal_shift_m: float = _option(0.0, ("detour",))
+    detour_keep_path: bool = _option(False, ("detour",))
     n_cbf: int = _option(3, ("qp",))
     hocbf_horizon: int = _option(3, ("qp",))
     gamma: float = _option(0.9, ("qp",))
@@ -202,6 +211,7 @@ class Formulation:
         check_field_types("Formulation", self)
         _choice("reference", self.reference, ("path", "goal"))
         _choice("nominal", self.nominal, ("last_control", "previous_plan"))
+        _choice("gsf_backend", self.gsf_backend, ("shapely", "torch"))
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
         _choice("guard_neighbor_model", self.guard_neighbor_model, ("keep", "speed", "increments"))
         if self.horizon < 3:

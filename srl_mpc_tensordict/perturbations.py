@@ -149,7 +149,8 @@ class NeighbourPositionNoise:
                           nominal.reshape(b * n, n, t1, 3), obstacles, rows.reshape(b * n, n),
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                           obstacle_geoms=obstacle_geoms,
-                          visible=None if visible is None else visible.repeat_interleave(n, 0))
+                          visible=None if visible is None else visible.repeat_interleave(n, 0),
+                          backend=f.gsf_backend)
         ar = torch.arange(n)
         pick = lambda x: x.reshape(b, n, n, *x.shape[2:])[:, ar, ar]
         return GSF(pick(gsf.neighbor), pick(gsf.direction), pick(gsf.distance))

@@ -330,7 +330,7 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     assert first[3] == first[2]  # no previous path: the line's bound
     stopped[0, 6] = True
     planner.aim(pos, goal, radius, ~stopped, stopped, shapes)
-    tag, pred, line, limit = planner._fields[(0, 0)]
+    tag, pred, line, limit = planner._fields[(0, 0)][:4]
     assert tag[0] != first[0][0] and limit < line  # planned again, stopped sooner
     thr = tag[2]
     g_node = int(planner._cells(goal[0, 0]) @ [planner.size, 1])
@@ -443,3 +443,63 @@ def test_the_near_filter_leaves_every_aim_point_unchanged(monkeypatch):
     for a, b in zip(fast, full):
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
+
+
+def test_keep_path_skips_the_search_only_while_the_path_stays_shortest():
+    """``keep_path``: a robot that parks away from robot 0's detour path leaves the path as it
+    is (no search), one that parks on it makes robot 0 plan again. Either way the path from the
+    robot costs what the shortest path on the new map costs. Oracle: scipy's unbounded Dijkstra
+    on the new graph."""
+    from scipy.sparse.csgraph import dijkstra
+
+    start, goal_xy = np.array([3.5, 5.0]), np.array([8.0, 5.0])
+
+    def world(keep, on_path=(0.0, 0.0)):
+        planner = ParkedDetour(1, 8, margin_m=MARGIN, keep_path=keep)
+        away = (8.0, 9.0)  # far from either way round the wall
+        shapes = np.concatenate([_vertices(_wall_world()), _vertices(_boxes([away, on_path]))[:, 1:]], 1)
+        pos = np.zeros((1, 8, 2))
+        pos[0, 0] = start
+        goal = pos.copy()
+        goal[0, 0] = goal_xy
+        return planner, shapes, pos, goal
+
+    def plan(planner, shapes, pos, goal, stopped):
+        planner.aim(pos, goal, np.full((1, 8), RADIUS), ~stopped, stopped, shapes)
+        tag, pred = planner._fields[(0, 0)][:2]
+        return tag, pred
+
+    def cost_and_shortest(planner, pred, stopped):
+        known = stopped[0].tobytes()
+        thr = planner._fields[(0, 0)][0][2]
+        s, g = (int(planner._cells(p) @ [planner.size, 1]) for p in (start, goal_xy))
+        dist = dijkstra(planner._graph(0, known, thr), indices=g)
+        return planner._path_cost(pred, planner._clears[0][known], thr, s, g), dist[s]
+
+    stopped = np.array([[False] + [True] * 5 + [False, False]])
+    # Where the first path passes the wall: a robot parks there in the third world.
+    probe, shapes, pos, goal = world(True)
+    _, pred = plan(probe, shapes, pos, goal, stopped.copy())
+    cells = probe._trace(pred, int(probe._cells(start) @ [probe.size, 1]),
+                         int(probe._cells(goal_xy) @ [probe.size, 1]))
+    xy = probe.lo + probe.cell * np.stack([cells // probe.size, cells % probe.size], -1)
+    crossing = tuple(xy[np.argmin(np.abs(xy[:, 0] - 5.0))])
+
+    for keep in (False, True):
+        planner, shapes, pos, goal = world(keep, crossing)
+        plan(planner, shapes, pos, goal, stopped.copy())
+        searches = planner.searches
+        away = stopped.copy()
+        away[0, 6] = True
+        _, pred = plan(planner, shapes, pos, goal, away)
+        assert planner.searches == searches + (0 if keep else 1)
+        assert planner.kept == (1 if keep else 0)
+        cost, shortest = cost_and_shortest(planner, pred, away)
+        assert cost == pytest.approx(shortest, rel=1e-12)
+        on = away.copy()
+        on[0, 7] = True  # parks where the path passes the wall
+        searches = planner.searches
+        _, moved = plan(planner, shapes, pos, goal, on)
+        assert planner.searches == searches + 1
+        cost, shortest = cost_and_shortest(planner, moved, on)
+        assert cost == pytest.approx(shortest, rel=1e-12)

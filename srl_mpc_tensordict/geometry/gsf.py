@@ -1,14 +1,17 @@
 """Geometric separation features (GSFs, SPEC §3) and collision checks, vectorised with shapely 2.
 
 Objects of one world are indexed robots first (``0..N-1``) then static obstacle parts
-(``N..N+M-1``). Every exact distance comes from GEOS (``shapely.distance`` / ``shapely.shortest_line``
-over arrays of geometries); torch only prunes pairs that cannot be among the K closest, using
+(``N..N+M-1``). With the default ``backend="shapely"`` every exact distance comes from GEOS
+(``shapely.distance`` / ``shapely.shortest_line`` over arrays of geometries); ``backend="torch"``
+computes the same quantities from the padded vertex tensors (:func:`convex_shortest_diff`, no
+shapely objects). Either way torch prunes pairs that cannot be among the K closest, using
 bounding discs about each polygon's vertex centroid (inside a convex polygon, so the centroid
 distance is an upper bound and centroid distance minus both radii a lower bound).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +19,9 @@ import shapely
 import torch
 
 from .polygon import separation_along
+
+BACKENDS = ("shapely", "torch")
+_CHUNK_ELEMENTS = 1 << 14  # convex_shortest_diff's edges per chunk (small temporaries are faster)
 
 
 @dataclass
@@ -37,6 +43,75 @@ def polygons_from_vertices(world_vertices: np.ndarray) -> np.ndarray:
     """Shapely polygons from ``(..., V, 2)`` world vertices; returns an object array of shape (...)."""
     flat = np.ascontiguousarray(world_vertices.reshape(-1, *world_vertices.shape[-2:]))
     return shapely.polygons(flat).reshape(world_vertices.shape[:-2])
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} is not one of {BACKENDS}")
+
+
+def _lowest(p: torch.Tensor) -> torch.Tensor:
+    """``(P, 1)`` index of the lowest, then leftmost vertex of ``(2, P, V)`` polygons."""
+    y = p[1]
+    return p[0].masked_fill(y > y.amin(-1, keepdim=True), math.inf).argmin(-1, keepdim=True)
+
+
+def convex_shortest_diff(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Shortest line between P pairs of convex polygons, vectorised (the torch backend's GEOS).
+
+    The closest points' difference is the point of the Minkowski difference A ⊕ (−B) nearest the
+    origin. That polygon's boundary is both polygons' edges sorted by angle, walked from the sum
+    of their lowest (then leftmost) vertices, so this is the minimum over Va + Vb point–segment
+    distances; the origin inside or on it means overlap, containment or touching (0). Pairs go
+    in chunks of ``_CHUNK_ELEMENTS`` edges. Agrees with GEOS to rounding (~1e-14 m at 20 m from
+    the origin); pairs that touch to within rounding may come out 0 where GEOS gives ~1e-17 m,
+    or the other way round.
+
+    Args:
+        a: ``(P, Va, 2)`` vertices [m] of convex counter-clockwise polygons, padded by repeating a
+            vertex (zero-length edges add nothing to the boundary).
+        b: ``(P, Vb, 2)`` the same for the other polygon of each pair.
+
+    Returns:
+        diff ``(P, 2)`` [m] closest point on ``a`` − closest point on ``b`` (the zero vector where
+        the polygons intersect or touch) and dist ``(P,)`` [m] its norm.
+    """
+    p = a.shape[0]
+    step = max(1, _CHUNK_ELEMENTS // (a.shape[1] + b.shape[1]))
+    if p > step:
+        parts = [convex_shortest_diff(a[s:s + step], b[s:s + step]) for s in range(0, p, step)]
+        return torch.cat([d for d, _ in parts]), torch.cat([n for _, n in parts])
+    pa = a.permute(2, 0, 1).contiguous()  # (2, P, Va): x and y planes of A
+    pb = b.permute(2, 0, 1).neg()  # (2, P, Vb): −B
+    start = (pa.gather(2, _lowest(pa).expand(2, -1, -1))
+             + pb.gather(2, _lowest(pb).expand(2, -1, -1)))  # (2, P, 1)
+    e = torch.cat([pa.roll(-1, 2) - pa, pb.roll(-1, 2) - pb], 2)  # (2, P, Va + Vb) edges
+    # Angles in [0, 2π); an edge leaving a lowest-leftmost vertex has dy ≥ 0, so it sorts first.
+    ang = torch.atan2(e[1], e[0])
+    ang = ang + (ang < 0) * (2 * math.pi)
+    e = e.gather(2, ang.argsort(-1).expand(2, -1, -1))
+    v = e.cumsum(2).sub_(e).add_(start)  # boundary vertex k = start + Σ_{l<k} e_l
+    outside = (e[1] * v[0] < e[0] * v[1]).any(-1)  # the origin is right of some CCW edge
+    ee = (e * e).sum(0).clamp_min_(torch.finfo(e.dtype).tiny)
+    t = (v * e).sum(0).div_(ee).neg_().clamp_(0.0, 1.0)
+    q = v.addcmul_(t, e)  # each edge's point nearest the origin
+    d2, best = (q * q).sum(0).min(-1, keepdim=True)
+    diff = torch.where(outside[:, None], q.gather(2, best.expand(2, -1, -1))[:, :, 0].T, 0.0)
+    return diff, torch.where(outside, d2[:, 0].sqrt(), 0.0)
+
+
+def _step_world(robot_world: torch.Tensor, obstacle_world: torch.Tensor | None) -> torch.Tensor:
+    """``(B, N + M, T+1, max(V, W), 2)`` world vertices of all objects per step (static obstacles
+    repeat across steps), each padded by repeating its last vertex; detached, as shapely's."""
+    robot_world = robot_world.detach()
+    if obstacle_world is None or not obstacle_world.shape[1]:
+        return robot_world
+    obstacle_world = obstacle_world.detach()
+    t1, v, w = robot_world.shape[2], robot_world.shape[-2], obstacle_world.shape[-2]
+    width = max(v, w)
+    pad = lambda x: torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], width - x.shape[-2], 2)], -2)
+    obs = pad(obstacle_world)[:, :, None].expand(-1, -1, t1, -1, -1)
+    return torch.cat([pad(robot_world), obs], 1)
 
 
 def _bounding_discs(world_vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -81,48 +156,66 @@ def _candidate_pairs(
 
 
 def pair_distances(
-    geoms: np.ndarray, pairs: torch.Tensor, n_objects: int
-) -> np.ndarray:
-    """Exact distances for pairs (b, i, j) of a ``(B, O)`` geometry array."""
+    geoms: np.ndarray | None, pairs: torch.Tensor, n_objects: int, backend: str = "shapely",
+    world_vertices: torch.Tensor | None = None,
+) -> np.ndarray | torch.Tensor:
+    """Exact distances [m] for pairs (b, i, j): ``(P,)`` numpy from the ``(B, O)`` geometry array
+    ``geoms`` (``backend="shapely"``), or a ``(P,)`` tensor from the ``(B, O, V, 2)`` padded
+    ``world_vertices`` (``backend="torch"``, ``geoms`` unused)."""
+    _check_backend(backend)
+    if backend == "torch":
+        b, i, j = pairs.unbind(-1)
+        return convex_shortest_diff(world_vertices[b, i], world_vertices[b, j])[1]
     idx = pairs.cpu().numpy()
     return shapely.distance(geoms[idx[:, 0], idx[:, 1]], geoms[idx[:, 0], idx[:, 2]])
 
 
 def nearest_and_contact(
     world_vertices: torch.Tensor,
-    geoms: np.ndarray,
+    geoms: np.ndarray | None,
     n_robots: int,
     rows: torch.Tensor | None = None,
+    backend: str = "shapely",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Current distance of each robot to its nearest object, and which robots touch one.
 
     Args:
-        world_vertices: ``(B, O, V, 2)`` world vertices of all objects (robots first).
-        geoms: ``(B, O)`` the same as shapely polygons.
+        world_vertices: ``(B, O, V, 2)`` world vertices [m] of all objects (robots first), padded
+            to V by repeating each polygon's last vertex.
+        geoms: ``(B, O)`` the same as shapely polygons (unused, may be None, with ``"torch"``).
         n_robots: N.
         rows: ``(B, N)`` bool robots to evaluate (default all).
+        backend: ``"shapely"`` (GEOS on ``geoms``) or ``"torch"`` (:func:`convex_shortest_diff` on
+            ``world_vertices``, no shapely objects); the same up to rounding, so contact can differ
+            only for pairs touching to within ~1e-16 m.
 
     Returns:
         nearest ``(B, N)`` [m] (inf where not evaluated or no other object) and contact ``(B, N)``
         bool (polygon intersection, touching counts).
     """
+    _check_backend(backend)
     b = world_vertices.shape[0]
     rows = torch.ones(b, n_robots, dtype=torch.bool) if rows is None else rows
     center, radius = _bounding_discs(world_vertices)
     pairs = _candidate_pairs(center, radius, n_robots, 1, rows)
     nearest = torch.full((b, n_robots), float("inf"), dtype=world_vertices.dtype)
     if len(pairs):
-        d = torch.as_tensor(pair_distances(geoms, pairs, geoms.shape[1]), dtype=nearest.dtype)
+        d = torch.as_tensor(pair_distances(geoms, pairs, world_vertices.shape[1], backend,
+                                           world_vertices), dtype=nearest.dtype)
         flat = nearest.view(-1)
         flat.scatter_reduce_(0, pairs[:, 0] * n_robots + pairs[:, 1], d, reduce="amin")
     return nearest, nearest <= 0.0
 
 
 def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows, visible,
-          distance_horizon) -> torch.Tensor:
+          distance_horizon, backend: str = "shapely", world: torch.Tensor | None = None
+          ) -> torch.Tensor:
     """(B, N, N + M) each robot's minimum exact distance to each candidate object over steps
-    k = 1..``distance_horizon`` (inf for objects pruned as never among its ``k_keep`` closest)."""
-    b, o = geoms.shape[0], geoms.shape[1]
+    k = 1..``distance_horizon`` (inf for objects pruned as never among its ``k_keep`` closest),
+    from ``geoms`` (B, O, T+1) polygons (``"shapely"``) or ``world`` (B, O, T+1, V, 2) vertices
+    (``"torch"``)."""
+    _check_backend(backend)
+    b, o = (geoms if backend == "shapely" else world).shape[:2]
     rank = torch.full((b, n, o), float("inf"), dtype=rob_center.dtype)
     for k in range(1, distance_horizon + 1):
         center = rob_center[:, :, k]
@@ -133,20 +226,35 @@ def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows
         pairs = _candidate_pairs(center, radius, n, k_keep, rows, visible)
         if not len(pairs):
             continue
-        d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, o), dtype=rank.dtype)
+        if backend == "shapely":
+            d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, o), dtype=rank.dtype)
+        else:
+            d = pair_distances(None, pairs, o, backend, world[:, :, k]).to(rank.dtype)
         cur = rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]]
         rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]] = torch.minimum(cur, d)
     return rank
 
 
-def _shortest_lines(geoms, bi, ii, jj, o: int, dtype) -> torch.Tensor:
-    """(P, T, 2) ego point − neighbour point of shapely's shortest line for each pair
-    (bi, ii, jj) at steps k = 1..T (``geoms`` (B, O, T+1) polygons)."""
+def _shortest_lines(geoms, bi, ii, jj, o: int, dtype, backend: str = "shapely",
+                    world: torch.Tensor | None = None) -> torch.Tensor:
+    """(P, T, 2) ego point − neighbour point of the shortest line for each pair (bi, ii, jj) at
+    steps k = 1..T, from ``geoms`` (B, O, T+1) polygons with shapely (``"shapely"``) or from
+    ``world`` (B, O, T+1, V, 2) vertices with :func:`convex_shortest_diff` (``"torch"``)."""
+    _check_backend(backend)
     # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
     # solve each unordered pair once.
-    horizon = geoms.shape[2] - 1
     lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
     codes, inverse = torch.unique((bi * o + lo) * o + hi, return_inverse=True)
+    sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
+    if backend == "torch":
+        horizon, v = world.shape[2] - 1, world.shape[-2]
+        ub, ua, uc = codes // (o * o), (codes // o) % o, codes % o
+        ks = torch.arange(1, horizon + 1, device=world.device)
+        ego = world[ub[:, None], ua[:, None], ks[None, :]].reshape(-1, v, 2)  # (U·T, V, 2)
+        nbr = world[ub[:, None], uc[:, None], ks[None, :]].reshape(-1, v, 2)
+        diff = convex_shortest_diff(ego, nbr)[0].to(dtype).view(len(codes), horizon, 2)
+        return diff[inverse] * sign
+    horizon = geoms.shape[2] - 1
     ub = (codes // (o * o)).numpy()
     ua = ((codes // o) % o).numpy()
     uc = (codes % o).numpy()
@@ -155,7 +263,6 @@ def _shortest_lines(geoms, bi, ii, jj, o: int, dtype) -> torch.Tensor:
     nbr = geoms[ub[:, None], uc[:, None], ks[None, :]]
     lines = shapely.shortest_line(ego.ravel(), nbr.ravel())
     pts = torch.as_tensor(shapely.get_coordinates(lines), dtype=dtype).view(len(codes), horizon, 2, 2)
-    sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
     return (pts[:, :, 0] - pts[:, :, 1])[inverse] * sign
 
 
@@ -199,6 +306,7 @@ def compute_gsf(
     robot_geoms: np.ndarray | None = None,
     obstacle_geoms: np.ndarray | None = None,
     visible: torch.Tensor | None = None,
+    backend: str = "shapely",
 ) -> GSF:
     """GSFs of SPEC §3 for every robot in ``rows`` along its nominal trajectory.
 
@@ -216,30 +324,41 @@ def compute_gsf(
         n_neighbors: K.
         distance_horizon: steps used for ranking.
         signed_overlap: report Φ(μ̄) < 0 instead of 0 for overlapping pairs.
-        robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (built if None).
-        obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world``.
+        robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (built if None;
+            unused with ``backend="torch"``).
+        obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world`` (likewise).
         visible: optional ``(B, N, N + M)`` bool, the objects each robot senses (the others are
             never its neighbours; ``geometry/sensing.py``). Default: all.
+        backend: ``"shapely"`` (GEOS on shapely polygons) or ``"torch"``
+            (:func:`convex_shortest_diff` on the padded vertex tensors; no shapely polygons are
+            built). Both give the same neighbours and features up to rounding (d̄ to ~1e-14 m),
+            except the order of exact ties and pairs touching to within rounding.
 
     Returns:
         :class:`GSF` with T = nominal horizon.
     """
+    _check_backend(backend)
     b, n, t1 = robot_world.shape[:3]
     horizon = t1 - 1
     dtype = robot_world.dtype
     m = 0 if obstacle_world is None else obstacle_world.shape[1]
-    if robot_geoms is None:
-        robot_geoms = polygons_from_vertices(robot_world.detach().cpu().numpy())
-    if m and obstacle_geoms is None:
-        obstacle_geoms = polygons_from_vertices(obstacle_world.detach().cpu().numpy())
-    # Object geometry per step: (B, O, T+1); static obstacles repeat across steps.
-    if m:
-        geoms = np.concatenate(
-            [robot_geoms, np.repeat(obstacle_geoms[:, :, None], t1, axis=2)], axis=1
-        )
-        obs_center, obs_radius = _bounding_discs(obstacle_world)
+    geoms = world = None
+    if backend == "torch":
+        world = _step_world(robot_world, obstacle_world)  # (B, O, T+1, V', 2)
     else:
-        geoms = robot_geoms
+        if robot_geoms is None:
+            robot_geoms = polygons_from_vertices(robot_world.detach().cpu().numpy())
+        if m and obstacle_geoms is None:
+            obstacle_geoms = polygons_from_vertices(obstacle_world.detach().cpu().numpy())
+        # Object geometry per step: (B, O, T+1); static obstacles repeat across steps.
+        if m:
+            geoms = np.concatenate(
+                [robot_geoms, np.repeat(obstacle_geoms[:, :, None], t1, axis=2)], axis=1
+            )
+        else:
+            geoms = robot_geoms
+    if m:
+        obs_center, obs_radius = _bounding_discs(obstacle_world)
     rob_center, rob_radius = _bounding_discs(robot_world)  # (B, N, T+1, 2), (B, N, T+1)
 
     k_keep = n_neighbors
@@ -250,7 +369,8 @@ def compute_gsf(
         return GSF(neighbor, direction, distance)
 
     rank = _rank(geoms, rob_center, rob_radius, obs_center if m else None,
-                 obs_radius if m else None, n, k_keep, rows, visible, distance_horizon)
+                 obs_radius if m else None, n, k_keep, rows, visible, distance_horizon,
+                 backend, world)
     kk = min(k_keep, n + m - 1)
     top = rank.topk(kk, dim=-1, largest=False)
     valid = torch.isfinite(top.values)
@@ -261,7 +381,8 @@ def compute_gsf(
         return GSF(neighbor, direction, distance)
     bi, ii, slot = sel[:, 0], sel[:, 1], sel[:, 2]
     jj = neighbor[bi, ii, slot]
-    diff = _shortest_lines(geoms, bi, ii, jj, n + m, dtype)  # ego point − neighbour point
+    # ego point − neighbour point
+    diff = _shortest_lines(geoms, bi, ii, jj, n + m, dtype, backend, world)
     dist = diff.norm(dim=-1)
     mu = diff / dist.clamp_min(1e-12)[..., None]
 

@@ -22,7 +22,10 @@ the shortest path (Dijkstra's predecessors), that it sees in a straight line wit
 Robots whose segment is free keep the plain goal reference, bit for bit. A robot's field is kept
 while the static set and its goal stay the same and its needed clearance stays within
 ``replan_m`` of the one it was planned for (d_safe moves every step in training; re-planning on
-each 5 cm of it cost most of the env's time); the sight checks always use the current clearance.
+each 5 cm of it cost most of the env's time); the sight checks always use the current clearance. With ``keep_path``, a change of the static set
+does not re-plan a robot whose path from where it stands keeps out of the new margin cells: the
+costs only rise as the set grows, so that path is still a shortest one (only ties between equal
+paths may differ from a new search).
 
 A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
 be out of reach for a robot that keeps its d_safe. With ``goal_shift_m`` > 0 such a goal moves,
@@ -72,11 +75,18 @@ class ParkedDetour:
             keep it below the arrival radius so that the shifted goal still counts as arrived);
             replan_m: a robot's path is planned again once its needed clearance differs by more
             than this from the one its path was planned for [m] (0 = on every change).
+        keep_path: keep a robot's path when the static set grows but no cell of the path from
+            the robot's cell has come within its clearance (``_still_shortest``).
+
+    Attributes:
+        searches, kept: how many Dijkstra searches ran, and how many re-plans ``keep_path``
+            skipped, since construction (for benchmarks).
     """
 
     def __init__(self, num_envs: int, n_robots: int, extent_m: tuple[float, float] = (-1.0, 11.0),
                  cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
-                 lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0):
+                 lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0,
+                 keep_path: bool = False):
         if not cell_m > 0:
             raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
         if not extent_m[1] - extent_m[0] > 2 * cell_m:
@@ -93,6 +103,8 @@ class ParkedDetour:
             raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m} and replan_m={replan_m} "
                              "must be >= 0")
         self.replan_m = float(replan_m)
+        self.keep_path = bool(keep_path)
+        self.searches = self.kept = 0
         self.goal_shift_m = float(goal_shift_m)
         axis = self.lo + self.cell * np.arange(self.size)
         self._gx, self._gy = np.meshgrid(axis, axis, indexing="ij")
@@ -234,9 +246,14 @@ class ParkedDetour:
                 return cached[1]
             if cached[3] < cached[2]:  # searched to the previous path only: on to the line
                 pred = self._search(bi, known, cached[0][2], g_node, cached[2])
-                self._fields[key] = (cached[0], pred, cached[2], cached[2])
+                self._fields[key] = (cached[0], pred, cached[2], cached[2], clear)
                 if pred[s_node] >= 0:
                     return pred
+        elif (self.keep_path and cached is not None and cached[0][1] == tag[1]
+              and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
+              and self._still_shortest(cached, clear, s_node, g_node)):
+            self.kept += 1
+            return cached[1]
         line = self._line_cost(clear, thr, (si, sj), (gi, gj))
         limit = line
         previous = cached
@@ -244,12 +261,45 @@ class ParkedDetour:
             cost = self._path_cost(previous[1], clear, thr, s_node, g_node)
             limit = min(line, cost * (1 + _SLACK) + _SLACK)
         pred = self._search(bi, known, thr, g_node, limit)
-        self._fields[key] = (tag, pred, line, limit)
+        self._fields[key] = (tag, pred, line, limit, clear)
         return pred
+
+    def _still_shortest(self, cached: tuple, clear: np.ndarray, s_node: int, g_node: int) -> bool:
+        """Whether the path that field ``cached`` gives from ``s_node`` is still a shortest one on
+        map ``clear``, which is no clearer anywhere than the map the field was searched on (the
+        static set only grows).
+
+        Dijkstra's field holds shortest paths on its own graph. On ``clear`` no edge costs less,
+        so a path whose cells all keep the cost they had (none has come within the clearance the
+        field was planned for) costs what it did, and no other path costs less."""
+        tag, pred, clear0 = cached[0], cached[1], cached[4]
+        if not (pred[s_node] >= 0 or s_node == g_node):
+            return False
+        if not (clear <= clear0).all():  # the set is not a superset of the planned one
+            return False
+        cells = self._trace(pred, s_node, g_node)
+        if cells is None:
+            return False
+        thr = tag[2]
+        ci, cj = cells // self.size, cells % self.size
+        return not ((clear[ci, cj] < thr) & (clear0[ci, cj] >= thr)).any()
+
+    @staticmethod
+    def _trace(pred: np.ndarray, s_node: int, g_node: int) -> np.ndarray | None:
+        """(L,) the cells of the path field ``pred`` gives from ``s_node`` to ``g_node``, both
+        included (None if it gives none)."""
+        nodes, node = [s_node], s_node
+        while node != g_node:
+            node = int(pred[node])
+            if node < 0 or len(nodes) > pred.size:
+                return None
+            nodes.append(node)
+        return np.array(nodes)
 
     def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float) -> np.ndarray:
         """scipy's Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr``,
         rooted at ``g_node`` and stopped at cost ``limit``: the predecessor field."""
+        self.searches += 1
         _, pred = dijkstra(self._graph(bi, known, thr), indices=g_node, return_predecessors=True,
                            limit=limit * (1 + 1e-9) + 1e-9)
         return pred
@@ -270,13 +320,9 @@ class ParkedDetour:
                    g_node: int) -> float:
         """Cost, in the grid graph for clearance ``thr`` over ``clear``, of the path the
         predecessor field ``pred`` gives from ``s_node`` to ``g_node`` (inf if it gives none)."""
-        nodes, node = [s_node], s_node
-        while node != g_node:
-            node = int(pred[node])
-            if node < 0 or len(nodes) > pred.size:
-                return math.inf
-            nodes.append(node)
-        cells = np.array(nodes)
+        cells = self._trace(pred, s_node, g_node)
+        if cells is None:
+            return math.inf
         return self._chain_cost(clear, thr, cells // self.size, cells % self.size)
 
     def _chain_cost(self, clear: np.ndarray, thr: float, ci: np.ndarray, cj: np.ndarray) -> float:

@@ -109,7 +109,8 @@ class Perceiver:
         self.seen = torch.zeros(b, n, n, dtype=torch.bool)
         self.detour = (ParkedDetour(b, n, extent_m=extent_m, margin_m=d.detour_margin_m,
                                     lookahead_m=d.detour_lookahead_m,
-                                    goal_shift_m=d.detour_goal_shift_m, replan_m=d.detour_replan_m)
+                                    goal_shift_m=d.detour_goal_shift_m, replan_m=d.detour_replan_m,
+                                    keep_path=d.detour_keep_path)
                        if d.detour else None)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
@@ -328,7 +329,7 @@ class Perceiver:
         f = self.options
         active = ~sc.stopped
         robot_geoms = None
-        if worlds is not None:
+        if worlds is not None and f.gsf_backend == "shapely":
             robot_geoms = np.empty(robot_world.shape[:3], dtype=object)
             robot_geoms[worlds.numpy()] = polygons_from_vertices(robot_world[worlds].numpy())
         gsf = compute_gsf(robot_world, sc.footprint, nominal_states,
@@ -336,7 +337,7 @@ class Perceiver:
                           active if worlds is None else active & worlds[:, None],
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
                           robot_geoms=robot_geoms, obstacle_geoms=sc.obstacle_geoms,
-                          visible=self.visible(sc.n_obstacles))
+                          visible=self.visible(sc.n_obstacles), backend=f.gsf_backend)
         if worlds is not None:
             last, w = self.last_gsf, worlds
             gsf = GSF(torch.where(w[:, None, None], gsf.neighbor, last.neighbor),
