@@ -38,6 +38,10 @@ def run(mode: str, args) -> dict:
 
     torch.manual_seed(0)
     off = {k: False for k in ("detour", "guard") if getattr(args, f"no_{k}")}
+    if args.detour_keep_path:
+        off["detour_keep_path"] = True
+    if args.gsf_backend:
+        off["gsf_backend"] = args.gsf_backend
     cfg = TrainConfig(num_envs=args.num_envs, collector=mode, val_every=0, threads=1,
                       frames_per_batch=args.frames_per_batch, minibatch=args.minibatch,
                       ppo_threads=args.ppo_threads, workers=args.workers, **off)
@@ -100,6 +104,10 @@ def main(argv=None):
     p.add_argument("--minibatch", type=int, default=500, help="TrainConfig.minibatch")
     p.add_argument("--no-detour", action="store_true", help="train env without Formulation.detour")
     p.add_argument("--no-guard", action="store_true", help="pipeline without Formulation.guard")
+    p.add_argument("--detour-keep-path", action="store_true",
+                   help="train env with Formulation.detour_keep_path (a speed option)")
+    p.add_argument("--gsf-backend", choices=["shapely", "torch"], default=None,
+                   help="Formulation.gsf_backend of the train env (default: the preset's)")
     p.add_argument("--workers", type=int, default=2,
                    help="multisync worker processes (TrainConfig.workers)")
     p.add_argument("--ppo-threads", type=int, default=2,
@@ -113,7 +121,9 @@ def main(argv=None):
     print(f"\nTraining throughput, {args.num_envs} worlds × 15 robots per collector "
           f"({args.workers} multisync workers), median of "
           f"{args.batches} batches, default formulation"
-          f"{' without ' + ' and '.join(off) if off else ''}\n")
+          f"{' without ' + ' and '.join(off) if off else ''}"
+          f"{', detour_keep_path on' if args.detour_keep_path else ''}"
+          f"{f', gsf_backend {args.gsf_backend}' if args.gsf_backend else ''}\n")
     print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:

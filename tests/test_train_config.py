@@ -146,3 +146,14 @@ def test_validation_cells_default_to_one_cell_and_parse_a_list():
 def test_bad_validation_cells_are_refused(cells, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(val_cells=cells)
+
+
+def test_speed_options_reach_the_training_formulation():
+    """``detour_keep_path`` and ``gsf_backend`` set the training env's (and so the exported
+    policy's) Formulation; unset, the preset's values; a bad value is refused up front."""
+    fast = TrainConfig(detour_keep_path=True, gsf_backend="torch").formulation_preset()
+    assert fast.detour_keep_path is True and fast.gsf_backend == "torch"
+    plain = TrainConfig().formulation_preset()
+    assert plain.detour_keep_path is False and plain.gsf_backend == "shapely"
+    with pytest.raises(ValueError, match="gsf_backend='geos'"):
+        TrainConfig(gsf_backend="geos")

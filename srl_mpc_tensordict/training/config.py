@@ -125,6 +125,9 @@ class TrainConfig:
             and the exported policy (None = the preset's value: on for ``"default"``, off for
             ``"literal"``). The shipped weights were trained without it (the three stage
             configs set ``false``).
+        detour_keep_path, gsf_backend: ``Formulation.detour_keep_path`` and
+            ``Formulation.gsf_backend`` of the training env and the exported policy, two speed
+            options (None = the preset's value: off and ``"shapely"``).
     """
 
     frames: int = 10_000_000
@@ -177,6 +180,8 @@ class TrainConfig:
     init_log_scale: float = -1.0
     detour: bool | None = None
     guard: bool | None = None
+    detour_keep_path: bool | None = None
+    gsf_backend: str | None = None
 
     def validates_at(self, batch: int) -> bool:
         """Whether training validates after its ``batch``-th batch (1-based)."""
@@ -228,6 +233,11 @@ class TrainConfig:
         except ValueError as err:
             raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen: {err}") from None
         self.stages()  # a malformed mix is refused here
+        try:
+            self.formulation_preset()
+        except ValueError as err:
+            raise ValueError(f"TrainConfig: formulation / detour / guard / detour_keep_path / "
+                             f"gsf_backend: {err}") from None
         self.validation_cells()  # and malformed validation cells
         try:
             self.reward_config()
@@ -280,8 +290,10 @@ class TrainConfig:
     def formulation_preset(self):
         """The training env's :class:`~srl_mpc_tensordict.config.Formulation`."""
 
-        extra = {k: bool(getattr(self, k)) for k in ("detour", "guard")
+        extra = {k: bool(getattr(self, k)) for k in ("detour", "guard", "detour_keep_path")
                  if getattr(self, k) is not None}
+        if self.gsf_backend is not None:
+            extra["gsf_backend"] = self.gsf_backend
         return Formulation.preset(self.formulation, **extra)
 
     def reward_config(self):
@@ -357,7 +369,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
              "lambda_frozen"),
     "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
                "reward_world_stall"),
-    "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard"),
+    "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard",
+                    "detour_keep_path", "gsf_backend"),
     "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "val_cells",
             "ckpt_every",
             "out_dir", "tracking_uri", "experiment", "run_name"),
