@@ -74,7 +74,8 @@ def bench(n, b, steps, repeats, variants: dict) -> dict:
 
 
 def _options(pairs: list[str]) -> dict:
-    """``KEY=VALUE`` Formulation overrides, the values read as YAML (``true``, ``0.2``, ``torch``)."""
+    """``KEY=VALUE`` Formulation overrides, the values read as YAML (``true``, ``0.2``,
+    ``torch``)."""
     import dataclasses
 
     import yaml
@@ -91,7 +92,8 @@ def _options(pairs: list[str]) -> dict:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--threads", type=int, default=2)

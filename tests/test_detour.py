@@ -457,7 +457,8 @@ def test_keep_path_skips_the_search_only_while_the_path_stays_shortest():
     def world(keep, on_path=(0.0, 0.0)):
         planner = ParkedDetour(1, 8, margin_m=MARGIN, keep_path=keep)
         away = (8.0, 9.0)  # far from either way round the wall
-        shapes = np.concatenate([_vertices(_wall_world()), _vertices(_boxes([away, on_path]))[:, 1:]], 1)
+        boxes = _vertices(_boxes([away, on_path]))[:, 1:]
+        shapes = np.concatenate([_vertices(_wall_world()), boxes], 1)
         pos = np.zeros((1, 8, 2))
         pos[0, 0] = start
         goal = pos.copy()

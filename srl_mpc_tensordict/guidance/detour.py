@@ -22,10 +22,10 @@ the shortest path (Dijkstra's predecessors), that it sees in a straight line wit
 Robots whose segment is free keep the plain goal reference, bit for bit. A robot's field is kept
 while the static set and its goal stay the same and its needed clearance stays within
 ``replan_m`` of the one it was planned for (d_safe moves every step in training; re-planning on
-each 5 cm of it cost most of the env's time); the sight checks always use the current clearance. With ``keep_path``, a change of the static set
-does not re-plan a robot whose path from where it stands keeps out of the new margin cells: the
-costs only rise as the set grows, so that path is still a shortest one (only ties between equal
-paths may differ from a new search).
+each 5 cm of it cost most of the env's time); the sight checks always use the current clearance.
+With ``keep_path``, a change of the static set does not re-plan a robot whose path from where it
+stands keeps out of the new margin cells: the costs only rise as the set grows, so that path is
+still a shortest one (only ties between equal paths may differ from a new search).
 
 A goal next to a parked robot (goals only keep 0.1 m between footprints, less than d_safe) can
 be out of reach for a robot that keeps its d_safe. With ``goal_shift_m`` > 0 such a goal moves,
