@@ -1,6 +1,12 @@
 """Geometry layer: convex footprints, support functions, GSFs and collision checks (no TorchRL)."""
 
-from .gsf import GSF, compute_gsf, nearest_and_contact, polygons_from_vertices
+from .gsf import (
+    GSF,
+    compute_gsf,
+    convex_shortest_diff,
+    nearest_and_contact,
+    polygons_from_vertices,
+)
 from .polygon import (
     circle_gsf,
     circumradius,
@@ -19,6 +25,7 @@ __all__ = [
     "circle_gsf",
     "circumradius",
     "compute_gsf",
+    "convex_shortest_diff",
     "nearest_and_contact",
     "pad_polygons",
     "polygons_from_vertices",
