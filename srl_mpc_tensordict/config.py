@@ -11,6 +11,8 @@ import dataclasses
 import numbers
 from dataclasses import dataclass, field
 
+from .geometry.gsf import BACKENDS as GSF_BACKENDS
+
 
 @dataclass(frozen=True)
 class RobotLimits:
@@ -211,7 +213,7 @@ class Formulation:
         check_field_types("Formulation", self)
         _choice("reference", self.reference, ("path", "goal"))
         _choice("nominal", self.nominal, ("last_control", "previous_plan"))
-        _choice("gsf_backend", self.gsf_backend, ("shapely", "torch"))
+        _choice("gsf_backend", self.gsf_backend, GSF_BACKENDS)
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
         _choice("guard_neighbor_model", self.guard_neighbor_model, ("keep", "speed", "increments"))
         if self.horizon < 3:

@@ -112,16 +112,20 @@ def test_a_mix_is_a_cycle_of_stages_and_counts_its_batches():
     assert plain.stages() == [("random_polygon", 7, 1)] and plain.stage_at(123) == (0, "random_polygon", 7)
 
 
-@pytest.mark.parametrize("mix, match", [
-    ("random:6:2", "scenario 'random' is unknown; allowed"),
-    ("random_polygon:6", "must be 'scenario:N:batches'"),
-    ("random_polygon:0:1", "needs N >= 1 and batches >= 1"),
-    ("random_polygon:x:1", "needs whole numbers"),
-    ("custom:5:1", "scenario 'custom' is unknown"),
+@pytest.mark.parametrize("field, value, match", [
+    ("mix", "random:6:2", "scenario 'random' is unknown; allowed"),
+    ("mix", "random_polygon:6", "must be 'scenario:N:batches'"),
+    ("mix", "random_polygon:0:1", "needs N >= 1 and batches >= 1"),
+    ("mix", "random_polygon:x:1", "needs whole numbers"),
+    ("mix", "custom:5:1", "scenario 'custom' is unknown"),
+    ("val_cells", "random:6:2", "scenario 'random' is unknown; allowed"),
+    ("val_cells", "random_polygon:6", "must be 'scenario:N:episodes'"),
+    ("val_cells", "random_polygon:5:0", "needs N >= 1 and episodes >= 1"),
+    ("val_cells", "traffic:x:4", "needs whole numbers"),
 ])
-def test_a_bad_mix_is_refused(mix, match):
+def test_a_bad_mix_or_validation_cell_is_refused(field, value, match):
     with pytest.raises(ValueError, match=match):
-        TrainConfig(mix=mix)
+        TrainConfig(**{field: value})
 
 
 def test_mix_scenarios_are_the_generated_scenarios():
@@ -135,17 +139,6 @@ def test_validation_cells_default_to_one_cell_and_parse_a_list():
     assert TrainConfig(val_robots=9, val_episodes=5).validation_cells() == [("random_polygon", 9, 5)]
     cfg = TrainConfig(val_cells="random_polygon:40:12, traffic:15:6")
     assert cfg.validation_cells() == [("random_polygon", 40, 12), ("traffic", 15, 6)]
-
-
-@pytest.mark.parametrize("cells, match", [
-    ("random:6:2", "scenario 'random' is unknown; allowed"),
-    ("random_polygon:6", "must be 'scenario:N:episodes'"),
-    ("random_polygon:5:0", "needs N >= 1 and episodes >= 1"),
-    ("traffic:x:4", "needs whole numbers"),
-])
-def test_bad_validation_cells_are_refused(cells, match):
-    with pytest.raises(ValueError, match=match):
-        TrainConfig(val_cells=cells)
 
 
 def test_speed_options_reach_the_training_formulation():

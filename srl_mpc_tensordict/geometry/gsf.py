@@ -214,7 +214,6 @@ def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows
     k = 1..``distance_horizon`` (inf for objects pruned as never among its ``k_keep`` closest),
     from ``geoms`` (B, O, T+1) polygons (``"shapely"``) or ``world`` (B, O, T+1, V, 2) vertices
     (``"torch"``)."""
-    _check_backend(backend)
     b, o = (geoms if backend == "shapely" else world).shape[:2]
     rank = torch.full((b, n, o), float("inf"), dtype=rob_center.dtype)
     for k in range(1, distance_horizon + 1):
@@ -226,10 +225,9 @@ def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows
         pairs = _candidate_pairs(center, radius, n, k_keep, rows, visible)
         if not len(pairs):
             continue
-        if backend == "shapely":
-            d = torch.as_tensor(pair_distances(geoms[:, :, k], pairs, o), dtype=rank.dtype)
-        else:
-            d = pair_distances(None, pairs, o, backend, world[:, :, k]).to(rank.dtype)
+        d = pair_distances(None if geoms is None else geoms[:, :, k], pairs, o, backend,
+                           None if world is None else world[:, :, k])
+        d = torch.as_tensor(d, dtype=rank.dtype)
         cur = rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]]
         rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]] = torch.minimum(cur, d)
     return rank
@@ -240,7 +238,6 @@ def _shortest_lines(geoms, bi, ii, jj, o: int, dtype, backend: str = "shapely",
     """(P, T, 2) ego point − neighbour point of the shortest line for each pair (bi, ii, jj) at
     steps k = 1..T, from ``geoms`` (B, O, T+1) polygons with shapely (``"shapely"``) or from
     ``world`` (B, O, T+1, V, 2) vertices with :func:`convex_shortest_diff` (``"torch"``)."""
-    _check_backend(backend)
     # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
     # solve each unordered pair once.
     lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
