@@ -108,6 +108,10 @@ class Formulation:
             the path from where it stands has come within the needed clearance: the path is still
             a shortest one (costs only rise as the set grows), so only its ties may differ from a
             new search, which is skipped (False = search again on every change).
+        detour_commit_m: a detouring robot within this distance [m] of the path it was aimed
+            along at its last step, and in sight of it, follows that path on instead of the
+            shortest path from where it stands, so that it does not flip sides round an obstacle
+            while it turns (0 = off: the shortest path from its own cell on every step).
 
     MPC side (the QP ``SRLMPCModule`` solves):
         n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
@@ -187,6 +191,7 @@ class Formulation:
     detour_replan_m: float = _option(0.1, ("detour",), literal=0.0)
     detour_goal_shift_m: float = _option(0.0, ("detour",))
     detour_keep_path: bool = _option(False, ("detour",))
+    detour_commit_m: float = _option(0.0, ("detour",))
     n_cbf: int = _option(3, ("qp",))
     hocbf_horizon: int = _option(3, ("qp",))
     gamma: float = _option(0.9, ("qp",))
@@ -241,7 +246,7 @@ class Formulation:
         optional = ("static_d_safe_m", "static_d_safe_range_m")  # None = off
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
                      "guard_noise_k",
-                     "detour_margin_m", "detour_goal_shift_m", "detour_replan_m",
+                     "detour_margin_m", "detour_goal_shift_m", "detour_replan_m", "detour_commit_m",
                      "guard_margin_m", *optional):
             value = getattr(self, name)
             if value is not None and not value >= 0:

@@ -182,6 +182,7 @@ def test_env_reference_aims_round_a_parked_wall(reference):
     ({"detour_lookahead_m": 0.0}, "detour_lookahead_m"),
     ({"detour_margin_m": -0.1}, "detour_margin_m"),
     ({"detour_replan_m": -0.1}, "detour_replan_m"),
+    ({"detour_commit_m": -0.5}, "detour_commit_m=-0.5"),
 ])
 def test_bad_detour_settings_are_rejected(fields, match):
     with pytest.raises(ValueError, match=match):
@@ -195,6 +196,42 @@ def test_bad_planner_arguments_are_rejected():
         ParkedDetour(1, 1, penalty=0.5)
     with pytest.raises(ValueError, match="replan_m=-1"):
         ParkedDetour(1, 1, replan_m=-1)
+    with pytest.raises(ValueError, match="commit_m=-1"):
+        ParkedDetour(1, 1, commit_m=-1)
+
+
+def _aim_past_the_wall(planner, y: float) -> np.ndarray:
+    """The aim point of a robot at (3, y) heading for (8, 5) through ``_wall_world``'s wall."""
+    shapes = _vertices(_wall_world())
+    stopped = np.array([[False] + [True] * 5])
+    pos = np.zeros((1, 6, 2))
+    pos[0, 0] = (3.0, y)
+    goal = pos.copy()
+    goal[0, 0] = (8.0, 5.0)
+    aim, _, used = planner.aim(pos, goal, np.full((1, 6), RADIUS), ~stopped, stopped, shapes)
+    assert used[0, 0]
+    return aim[0, 0]
+
+
+def test_a_committed_robot_keeps_its_side_of_the_wall_within_commit_m():
+    # The wall is symmetric about y = 5: the shortest path passes above it from y = 5.2 and
+    # below it from y = 4.8, so a robot moving across y = 5 flips sides without commit_m.
+    fresh = ParkedDetour(1, 6, margin_m=MARGIN)
+    assert _aim_past_the_wall(fresh, 5.2)[1] > 6.4 and _aim_past_the_wall(fresh, 4.8)[1] < 3.6
+    committed = ParkedDetour(1, 6, margin_m=MARGIN, commit_m=0.5)
+    above = _aim_past_the_wall(committed, 5.2)
+    np.testing.assert_array_equal(above, _aim_past_the_wall(ParkedDetour(1, 6, margin_m=MARGIN), 5.2))
+    # 0.4 m from the path it followed (and in sight of it): it follows that path on, above.
+    assert _aim_past_the_wall(committed, 4.8)[1] > 6.4
+    # 0.9 m from it: farther than commit_m, so its own shortest path, below.
+    far = _aim_past_the_wall(committed, 4.3)
+    np.testing.assert_array_equal(far, _aim_past_the_wall(ParkedDetour(1, 6, margin_m=MARGIN), 4.3))
+    assert far[1] < 3.6
+    # A reset forgets the path.
+    committed.reset()
+    _aim_past_the_wall(committed, 5.2)
+    committed.reset()
+    assert _aim_past_the_wall(committed, 4.8)[1] < 3.6
 
 
 def test_goal_next_to_a_parked_robot_moves_to_the_clear_side():

@@ -77,6 +77,11 @@ class ParkedDetour:
             than this from the one its path was planned for [m] (0 = on every change).
         keep_path: keep a robot's path when the static set grows but no cell of the path from
             the robot's cell has come within its clearance (``_still_shortest``).
+        commit_m: a detouring robot within this distance [m] of a cell of the path it was
+            aimed along at its last step, and in sight of that cell, follows the path on from
+            the nearest such cell instead of the shortest path from its own cell, so that a
+            robot turning round (or pushed aside) does not flip to the other side of an
+            obstacle each time it crosses where the two sides cost the same (0 = off).
 
     Attributes:
         searches, kept: how many Dijkstra searches ran, and how many re-plans ``keep_path``
@@ -86,7 +91,7 @@ class ParkedDetour:
     def __init__(self, num_envs: int, n_robots: int, extent_m: tuple[float, float] = (-1.0, 11.0),
                  cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
                  lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0,
-                 keep_path: bool = False):
+                 keep_path: bool = False, commit_m: float = 0.0):
         if not cell_m > 0:
             raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
         if not extent_m[1] - extent_m[0] > 2 * cell_m:
@@ -99,9 +104,10 @@ class ParkedDetour:
         self.size = int(round((extent_m[1] - extent_m[0]) / cell_m)) + 1
         self.margin, self.penalty, self.lookahead = float(margin_m), float(penalty), float(lookahead_m)
         self._near = max(1, int(round(0.5 / self.cell)))
-        if goal_shift_m < 0 or replan_m < 0:
-            raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m} and replan_m={replan_m} "
-                             "must be >= 0")
+        if goal_shift_m < 0 or replan_m < 0 or commit_m < 0:
+            raise ValueError(f"ParkedDetour: goal_shift_m={goal_shift_m}, replan_m={replan_m} "
+                             f"and commit_m={commit_m} must be >= 0")
+        self.commit_m = float(commit_m)
         self.replan_m = float(replan_m)
         self.keep_path = bool(keep_path)
         self.searches = self.kept = 0
@@ -136,7 +142,10 @@ class ParkedDetour:
             self._occ: list[dict] = [{} for _ in range(self.b)]
             self._sq: list[dict] = [{} for _ in range(self.b)]  # {object: squared distance map}
             self._fields: dict = {}
+            self._paths: dict = {}  # {(world, robot): (L,) cells it was last aimed along}
         for bi in worlds:
+            for k in [k for k in self._paths if k[0] == bi]:
+                del self._paths[k]
             self._clears[bi] = {}
             self._occ[bi] = {}
             self._sq[bi] = {}
@@ -389,6 +398,11 @@ class ParkedDetour:
         """
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
+        planned = set(range(self.b) if worlds is None else (int(w) for w in worlds))
+        # Only the robots that detour at this step keep a path (``commit_m``); ``_committed``
+        # reads the last step's.
+        self._last_paths = self._paths
+        self._paths = {k: v for k, v in self._paths.items() if k[0] not in planned}
         near = self._near_static(pos, goal, radius, active, stopped, robot_vertices,
                                  obstacle_polys, line_start, known)
         jobs = []  # (world, stopped set, robots): each robot plans round its world's set
@@ -514,8 +528,34 @@ class ParkedDetour:
         if not es.size:
             return
         fields = [self._field(bis[e], ids[e], keys[e], goals[e], float(thr[e]), ps[e]) for e in es]
-        aim[bis[es], ids[es]] = self._aim_many(fields, maps, ps[es], goals[es], thr[es], which[es])
+        aim[bis[es], ids[es]] = self._aim_many(fields, maps, ps[es], goals[es], thr[es], which[es],
+                                               robots=(bis[es], ids[es]))
         used[bis[es], ids[es]] = True
+
+    def _committed(self, preds, clear, ps, thrs, which, robots, ci, cj, g_nodes):
+        """(E,), (E,) the cells to trace the E robots' paths from (``commit_m``): the cell of
+        the path a robot was last aimed along that is nearest to it, where that lies within
+        ``commit_m``, in sight (``_blocked``) and on its current field (the path from there is
+        the old one wherever the field is unchanged); else the robot's own cell."""
+        ci, cj = ci.copy(), cj.copy()
+        cand, anchors = [], []
+        for e in range(len(preds)):
+            old = self._last_paths.get((int(robots[0][e]), int(robots[1][e])))
+            if old is None:
+                continue
+            pts = self.lo + self.cell * np.stack([old // self.size, old % self.size], -1)
+            dist = np.linalg.norm(pts - ps[e], axis=-1)
+            k = int(np.argmin(dist))
+            if dist[k] <= self.commit_m and (preds[e][old[k]] >= 0 or old[k] == g_nodes[e]):
+                cand.append(e)
+                anchors.append(old[k])
+        if cand:
+            cand, anchors = np.asarray(cand), np.asarray(anchors)
+            ends = self.lo + self.cell * np.stack([anchors // self.size, anchors % self.size], -1)
+            free = ~self._blocked(clear, ps[cand], ends.astype(np.float64), thrs[cand],
+                                  None if which is None else which[cand])
+            ci[cand[free]], cj[cand[free]] = anchors[free] // self.size, anchors[free] % self.size
+        return ci, cj
 
     def _shift_goal(self, clear: np.ndarray, g: np.ndarray, thr: float) -> np.ndarray:
         """A goal closer than ``thr`` to the static set moves, by at most ``goal_shift_m``, to
@@ -538,18 +578,22 @@ class ParkedDetour:
         return pts[best[np.argmin(off[best])]]
 
     def _aim_many(self, preds: list, clear, ps: np.ndarray, gs: np.ndarray, thrs: np.ndarray,
-                  which: np.ndarray | None = None) -> np.ndarray:
+                  which: np.ndarray | None = None, robots: tuple | None = None) -> np.ndarray:
         """(E, 2) aim points of E robots at ``ps`` heading for ``gs`` with needed clearances
         ``thrs``, each along its own field ``preds[e]``: the farthest point of the first
         ``lookahead_m`` of its path that is in sight (on map ``clear``, or ``clear[which[e]]``).
 
         The sight checks of all robots go through one ``_blocked`` call per stage (each segment
-        is sampled on its own, so this is the per-robot answer)."""
+        is sampled on its own, so this is the per-robot answer). ``robots``: their (world,
+        robot) indices, ((E,), (E,)), for ``commit_m``: each path is traced from the robot's
+        cell, or from its committed cell (``_committed``)."""
         out = gs.copy()
         steps = int(np.ceil(self.lookahead / self.cell))
         e_all = len(preds)
         ci, cj = np.moveaxis(self._cells(ps), -1, 0)
         gi, gj = np.moveaxis(self._cells(gs), -1, 0)
+        if self.commit_m > 0 and robots is not None:
+            ci, cj = self._committed(preds, clear, ps, thrs, which, robots, ci, cj, gi * self.size + gj)
         # Every robot's path, traced along its own predecessors in one array pass per step: a
         # robot stops at the goal cell (−9999, or cut off, which the finite costs rule out).
         stack = np.stack(preds)  # (E, size²)
@@ -566,6 +610,11 @@ class ParkedDetour:
             lengths += alive
             if not alive.any():
                 break
+        if self.commit_m > 0 and robots is not None:
+            start = ci * self.size + cj
+            for e in range(e_all):
+                self._paths[(int(robots[0][e]), int(robots[1][e]))] = np.r_[start[e],
+                                                                           nodes[e, :lengths[e]]]
         rows = np.nonzero(lengths > 0)[0]
         if not rows.size:
             return out
