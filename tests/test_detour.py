@@ -390,6 +390,35 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     np.testing.assert_array_equal(extended[pred >= 0], pred[pred >= 0])
 
 
+def test_sight_checks_of_many_segments_equal_each_segment_checked_alone():
+    # Oracle: one segment at a time, sampled every half cell from its start (its end point
+    # last), against min(thr, the clearance at either end) less half a cell.
+    planner = ParkedDetour(1, 1)
+    rng = np.random.default_rng(3)
+    maps = [rng.uniform(0.0, 1.5, (planner.size, planner.size)) for _ in range(4)]
+    half = 0.5 * planner.cell
+
+    def alone(clear, a, b, thr):
+        n = int(np.ceil(np.linalg.norm(b - a) / half))
+        pts = [a + min(k * half / max(np.linalg.norm(b - a), 1e-12), 1.0) * (b - a)
+               for k in range(n + 1)]
+        c = np.array([clear[tuple(planner._cells(q))] for q in pts])
+        return bool((c < min(thr, c[0], c[-1]) - half).any())
+
+    # Lengths from 0 to across the grid, so that they fall into several sample grids.
+    starts = rng.uniform(-1.5, 11.5, (300, 2))
+    ends = starts + rng.uniform(-1, 1, (300, 2)) * rng.choice([0.0, 0.05, 0.5, 3.0, 12.0], (300, 1))
+    thr = rng.uniform(0.2, 0.8, 300)
+    which = rng.integers(0, 4, 300)
+    got = planner._blocked(maps, starts, ends, thr, which)
+    want = [alone(maps[m], a, b, t) for m, a, b, t in zip(which, starts, ends, thr)]
+    assert got.tolist() == want and 0 < sum(want) < 300
+    # One map, one start, one threshold.
+    got = planner._blocked(maps[1], starts[0], ends, 0.5)
+    assert got.tolist() == [alone(maps[1], starts[0], b, 0.5) for b in ends]
+    assert planner._blocked(maps[0], starts[:0], ends[:0], 0.5).shape == (0,)
+
+
 def test_clearance_map_is_the_distance_transform_of_the_union():
     """The clearance map is built from per-object squared distance maps; oracle: scipy's
     Euclidean distance transform of the union of every occupied cell, equal bit for bit."""

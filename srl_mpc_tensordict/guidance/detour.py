@@ -341,10 +341,6 @@ class ParkedDetour:
         step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
         return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
 
-    def _sample(self, clear: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        i, j = np.moveaxis(self._cells(xy), -1, 0)
-        return clear[i, j]
-
     def _blocked(self, clear, start: np.ndarray, ends: np.ndarray, thr,
                  which: np.ndarray | None = None) -> np.ndarray:
         """(E,) whether the segments start[e] → ends[e] dip below min(thr, clearance at either
@@ -355,21 +351,43 @@ class ParkedDetour:
         seg = ends - start
         length = np.linalg.norm(seg, axis=-1)
         step = 0.5 * self.cell
-        k = np.arange(int(np.ceil(length.max(initial=0.0) / step)) + 1)
-        t = np.minimum(k[None, :] * step / np.maximum(length, 1e-12)[:, None], 1.0)  # (E, S)
-        xy = start[:, None, :] + t[..., None] * seg[:, None, :]
+        e_all = ends.shape[0]
+        thr = np.broadcast_to(np.asarray(thr, dtype=np.float64).reshape(-1), (e_all,))
         if which is None:
-            c = self._sample(clear, xy)
+            flat, base = clear.ravel(), np.zeros(e_all, dtype=np.int64)
         else:
-            i, j = np.moveaxis(self._cells(xy), -1, 0)
-            c = np.empty(i.shape)
-            for m in np.unique(which):
-                rows = np.nonzero(which == m)[0]
-                c[rows] = clear[m][i[rows], j[rows]]
-        floor = np.minimum(np.asarray(thr, dtype=np.float64).reshape(-1, 1),
-                           np.minimum(c[:, :1], c[:, -1:]))
-        # Half a cell of slack: the sampled clearance is a nearest-cell value.
-        return (c < floor - 0.5 * self.cell).any(-1)
+            flat = self._stacked(clear)
+            base = np.asarray(which, dtype=np.int64) * (self.size * self.size)
+        out = np.zeros(e_all, dtype=bool)
+        # Segments of similar length share one grid of samples. A segment's samples past its
+        # end all clip to its end point, so it is sampled at the same points as alone.
+        counts = np.ceil(length / step).astype(np.int64) + 1
+        order = np.argsort(counts, kind="stable")
+        counts = counts[order]
+        lo = 0
+        while lo < e_all:
+            hi = int(np.searchsorted(counts, max(2 * int(counts[lo]), 8), side="right"))
+            rows = order[lo:hi]
+            k = np.arange(int(counts[hi - 1]))
+            t = np.minimum(k[None, :] * step / np.maximum(length[rows], 1e-12)[:, None], 1.0)
+            xy = start[rows][:, None, :] + t[..., None] * seg[rows][:, None, :]  # (E', S, 2)
+            ij = self._cells(xy)
+            c = flat[base[rows][:, None] + ij[..., 0] * self.size + ij[..., 1]]
+            floor = np.minimum(thr[rows][:, None], np.minimum(c[:, :1], c[:, -1:]))
+            # Half a cell of slack: the sampled clearance is a nearest-cell value.
+            out[rows] = (c < floor - 0.5 * self.cell).any(-1)
+            lo = hi
+        return out
+
+    def _stacked(self, maps: list) -> np.ndarray:
+        """The clearance maps ``maps`` raveled one after the other (cached while the same map
+        objects come again, as within one ``aim`` call; the cache holds them, so their ids stay
+        theirs)."""
+        key = tuple(id(m) for m in maps)
+        cached = getattr(self, "_stack", None)
+        if cached is None or cached[0] != key:
+            cached = self._stack = (key, np.concatenate([m.ravel() for m in maps]), list(maps))
+        return cached[1]
 
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
