@@ -12,8 +12,9 @@ The committed tables are made from the files under ``experiments/``.
 
 Every cell is logged to MLflow (default ``sqlite:///mlflow.db`` in the working directory,
 ``MLFLOW_TRACKING_URI`` or ``--tracking-uri`` override it). OUT gets ``results.csv``,
-``results.md``, the plots and ``manifest.json`` (the command, commit, options, machine, date and
-wall time that made them).
+``results.md``, ``episodes.csv`` (each episode's outcome and cause, for paired comparisons:
+``lightning_jobs/compare.py``), the plots and ``manifest.json`` (the command, commit, options,
+machine, date and wall time that made them).
 """
 
 from __future__ import annotations
@@ -175,7 +176,8 @@ def _die_with_parent(poll_s: float = 2.0) -> None:
 
 
 def run_cell(args: dict, name: str, n: int):
-    """Evaluate one (controller, N) cell; returns (summary, GIF paths). Runs in a worker too."""
+    """Evaluate one (controller, N) cell; returns (summary, GIF paths, episode rows). Runs in a
+    worker too."""
     torch.set_num_threads(args["threads"])
     from srl_mpc_tensordict.controllers import MPC_CONTROLLERS, controller_from_file
     from srl_mpc_tensordict.evaluation import evaluate
@@ -202,6 +204,9 @@ def run_cell(args: dict, name: str, n: int):
     s = res.summary
     has_lambda = name in MPC_CONTROLLERS  # (the env carries a λ for every controller)
     name = s["controller"] = label(args, entry)
+    from srl_mpc_tensordict.evaluation.paired import episode_rows
+
+    episodes = episode_rows(name, s, res.episodes)
     s["wall_s"] = round(time.time() - t0, 1)
     print(f"{name:>12} N={n:<3} S/C/T = {s['success']:.0f}/{s['collision']:.0f}/"
           f"{s['timeout']:.0f} %  speed {s['speed_mean']:.2f} m/s  "
@@ -216,7 +221,7 @@ def run_cell(args: dict, name: str, n: int):
                                    f"{name}, N = {n}, seed {args['seed']}, episode {ep}")
         if plot is not None:
             gifs.append(plot)
-    return s, gifs
+    return s, gifs, episodes
 
 
 def main(argv=None):
@@ -233,12 +238,14 @@ def main(argv=None):
         raise SystemExit(f"evaluate.py: --label={args.label!r} needs --w-p, --w-u or --d-safe")
     torch.set_num_threads(args.threads)
     from srl_mpc_tensordict.evaluation.plots import outcome_bars, success_vs_n
+    from srl_mpc_tensordict.evaluation.paired import EPISODE_COLUMNS
     from srl_mpc_tensordict.evaluation.tables import (
         current_commit,
         read_csv,
         results_markdown,
         write_csv,
         write_manifest,
+        write_rows,
     )
     from srl_mpc_tensordict.tracking import start_job_run
 
@@ -246,7 +253,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     command = "python lightning_jobs/evaluate.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-    rows = []
+    rows, episodes = [], {}  # episodes: {(controller, N): its episode rows}
     extra = ("perturbation", "level") if args.perturbation else ()
     run = None
     if not args.no_mlflow:
@@ -275,6 +282,12 @@ def main(argv=None):
                     if (label(vars(args), name), n) in done}
             kept = [c for c in cells if c in done]
             print(f"--resume: keeping {len(kept)} cells from {out / 'results.csv'}: {kept}")
+            if (out / "episodes.csv").is_file():
+                names = {(done[c]["controller"], c[1]): c for c in kept}
+                for r in read_csv(out / "episodes.csv"):
+                    c = names.get((r["controller"], r["robots"]))
+                    if c is not None and r.get("seed") == args.seed:
+                        episodes.setdefault(c, []).append(r)
         todo = [c for c in cells if c not in done]
         if args.workers > 1:
             import concurrent.futures as cf
@@ -291,7 +304,7 @@ def main(argv=None):
             if (name, n) in done:
                 rows.append(res)
                 continue
-            s, gifs = res
+            s, gifs, episodes[(name, n)] = res
             rows.append(s)
             if run is not None:
                 import mlflow
@@ -305,6 +318,8 @@ def main(argv=None):
                     mlflow.log_artifact(str(g), "lambda" if Path(g).suffix == ".png" else "gifs")
             pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
             write_csv(rows + pending, out / "results.csv", extra=extra)
+            write_rows([r for c in cells if c in episodes for r in episodes[c]],
+                       out / "episodes.csv", EPISODE_COLUMNS[:4] + extra + EPISODE_COLUMNS[4:])
             if len(rows) < len(cells):  # a job stopped early still leaves its table so far
                 publish(rows, f"\n{len(rows)} of {len(cells)} cells so far.\n")
         if pool is not None:
@@ -313,8 +328,8 @@ def main(argv=None):
         if run is not None:
             import mlflow
 
-            for f in ("results.csv", "results.md", "outcomes.png", "success_vs_n.png",
-                      "manifest.json"):
+            for f in ("results.csv", "results.md", "episodes.csv", "outcomes.png",
+                      "success_vs_n.png", "manifest.json"):
                 mlflow.log_artifact(str(out / f))
             # The table itself, which the MLflow UI shows (and compares across runs) as a table.
             cols = sorted({k for r in rows for k in r})

@@ -30,6 +30,8 @@ def test_resume_keeps_finished_cells_and_runs_the_rest(tmp_path):
     got, want = _rows(resumed), _rows(fresh)
     assert got[("orca", "3")]["path_mean"] == "123"
     assert got[("orca", "4")] == want[("orca", "4")]  # the missing cell was run, deterministically
+    # episodes.csv holds the kept cell's episodes (read back) and the new cell's, as a fresh run.
+    assert (resumed / "episodes.csv").read_text() == (fresh / "episodes.csv").read_text()
     assert "--resume" in (resumed / "results.md").read_text()
     # A different episode count is a different cell: nothing is kept.
     rows = main(["--controllers", "orca", "--robots", "3", "--out", str(resumed), "--resume",

@@ -48,6 +48,17 @@ def write_csv(rows: list[dict], path: str | Path, extra: tuple[str, ...] = ()) -
     return path
 
 
+def write_rows(rows: list[dict], path: str | Path, columns: tuple[str, ...]) -> Path:
+    """Write ``rows`` with exactly ``columns`` (e.g. ``episodes.csv``; missing values empty)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
 def read_csv(path: str | Path) -> list[dict]:
     """Rows of a ``results.csv`` written by :func:`write_csv`, numbers parsed back to int/float."""
 
