@@ -94,6 +94,10 @@ def parse_args(argv=None):
                    help="controller column suffix for runs with --w-p/--w-u/--d-safe, e.g. '_wp1' "
                         "writes manual_mpc_wp1 (default: the λ given, e.g. manual_mpc_wp1); "
                         "--resume matches cells by this name, so keep one label per λ")
+    p.add_argument("--replicate", type=int, default=0,
+                   help="WorldConfig.replicate: 0 = the worlds as drawn; R > 0 moves every start "
+                        "by about 1e-6 m (the same worlds up to rounding), cells named e.g. "
+                        "srl_mpc_r1: compare.py against R = 0 counts the outcomes rounding decides")
     p.add_argument("--out", default="outputs/eval", help="output directory")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--experiment", default="srl-mpc-evaluate")
@@ -149,13 +153,14 @@ def label(args: dict, name: str) -> str:
         name = Path(name).stem
     if base in MPC_CONTROLLERS:
         name += "".join(suffix for flag, (_, suffix, _) in FEATURES_OFF.items() if args.get(flag))
+    rep = f"_r{args['replicate']}" if args.get("replicate") else ""
     lam = fixed_params(args)
     if not lam:
-        return name
+        return name + rep
     if args.get("label"):
-        return name + args["label"]
+        return name + args["label"] + rep
     # MLflow metric names and file names allow letters, digits, "_", "-", "." and "/" only.
-    return name + "".join(f"_{k.replace('_', '')}{v:g}" for k, v in lam.items())
+    return name + "".join(f"_{k.replace('_', '')}{v:g}" for k, v in lam.items()) + rep
 
 
 def _die_with_parent(poll_s: float = 2.0) -> None:
@@ -200,7 +205,8 @@ def run_cell(args: dict, name: str, n: int):
     res = evaluate(controller, scenario=args["scenario"], n_robots=n, episodes=args["episodes"],
                    seed=args["seed"], num_envs=min(args["num_envs"], args["episodes"]),
                    perturbation=args["perturbation"], level=args["level"],
-                   record=list(range(args["gifs"])), progress=args["workers"] == 1, **kw)
+                   record=list(range(args["gifs"])), progress=args["workers"] == 1,
+                   replicate=args.get("replicate", 0), **kw)
     s = res.summary
     has_lambda = name in MPC_CONTROLLERS  # (the env carries a λ for every controller)
     name = s["controller"] = label(args, entry)

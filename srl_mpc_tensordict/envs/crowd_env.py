@@ -24,6 +24,8 @@ Modes: ``"evaluation"`` (one episode per world; it ends when every robot arrived
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 
 import numpy as np
@@ -234,6 +236,12 @@ class PolygonCrowdEnv(EnvBase):
         rng = np.random.default_rng([self.seed, episode])
         layout = self._custom or sample_layout(self.scenario, self.n_robots, rng, self.world)
         self._respawn_rng[bi] = np.random.default_rng([self.seed, episode, 1])
+        if self.world.replicate:  # the same world, its starts moved at the scale of rounding
+            jitter = np.random.default_rng([self.seed, episode, 2, self.world.replicate]).normal(
+                0.0, self.world.replicate_jitter_m, (len(layout.starts), 2))
+            starts = layout.starts.copy()
+            starts[:, :2] += jitter
+            layout = dataclasses.replace(layout, starts=starts)
         self._write_layout(bi, layout)
 
     def _respawn(self, bi: int, robots: torch.Tensor):

@@ -41,6 +41,13 @@ class WorldConfig:
         ccd_tolerance_m: the continuous check reports a pair whose distance came within this of
             contact [m]: it never misses a contact, and a reported one is at most this far from
             a true one.
+        replicate: 0 = the episode's world as drawn. r > 0 moves every start by a fixed offset
+            of about ``replicate_jitter_m``, drawn from ``default_rng([seed, episode, 2, r])``:
+            the same world up to rounding, so that replicates show how many outcomes rounding
+            decides (``docs/protocol.md``).
+        replicate_jitter_m: the offsets' standard deviation per axis [m] (1 µm: about the
+            rounding of the float32 observations at 10 m, which a smaller offset would not
+            reach).
     """
 
     size_m: float = 10.0
@@ -57,10 +64,18 @@ class WorldConfig:
     vertices_range: tuple[int, int] = (4, 9)
     continuous_collisions: bool = True
     ccd_tolerance_m: float = 1e-3
+    replicate: int = 0
+    replicate_jitter_m: float = 1e-6
 
     def __post_init__(self):
         if not self.ccd_tolerance_m > 0:
             raise ValueError(f"WorldConfig: ccd_tolerance_m={self.ccd_tolerance_m} must be > 0")
+        if isinstance(self.replicate, bool) or not isinstance(self.replicate, int) or self.replicate < 0:
+            raise ValueError(f"WorldConfig: replicate={self.replicate!r} must be an int >= 0 "
+                             "(0 = the world as drawn)")
+        if not 0 < self.replicate_jitter_m <= 1e-3:
+            raise ValueError(f"WorldConfig: replicate_jitter_m={self.replicate_jitter_m} must be "
+                             "in (0, 1e-3] m (a perturbation at the scale of rounding)")
 
 
 @dataclass

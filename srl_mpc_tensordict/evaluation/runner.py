@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import time
 from dataclasses import dataclass, field
@@ -174,6 +176,7 @@ def evaluate(
     progress: bool = True,
     env_kwargs: dict | None = None,
     compensate_delay: bool = False,
+    replicate: int = 0,
     **controller_overrides,
 ) -> EvalResult:
     """Evaluate a controller on ``episodes`` worlds of a scenario (SPEC §2 protocol).
@@ -193,6 +196,8 @@ def evaluate(
         env_kwargs: extra ``make_env`` keywords.
         compensate_delay: with ``perturbation="action_delay"``, plan from the state the queued
             commands lead to (:class:`~srl_mpc_tensordict.perturbations.DelayCompensatedMPC`).
+        replicate: ``WorldConfig.replicate`` of the env (0 = the worlds as drawn; r > 0 moves
+            every start at the scale of rounding, to count the outcomes rounding decides).
         **controller_overrides: passed to ``make_controller``.
     """
 
@@ -221,6 +226,10 @@ def evaluate(
                                                    compensate=compensate_delay)
     env = make_env(scenario, n_robots=n_robots, num_envs=num_envs, seed=seed,
                    transforms=transforms, **kwargs)
+    if replicate:
+        base = env.base_env
+        base.world = dataclasses.replace(base.world, replicate=check_int("evaluate", "replicate",
+                                                                         replicate, 0))
     check_guard_matches_env(controller, env.base_env)
     bar = None
     if progress:
