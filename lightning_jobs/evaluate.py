@@ -251,7 +251,6 @@ def main(argv=None):
         results_markdown,
         write_csv,
         write_manifest,
-        write_rows,
     )
     from srl_mpc_tensordict.tracking import start_job_run
 
@@ -324,8 +323,8 @@ def main(argv=None):
                     mlflow.log_artifact(str(g), "lambda" if Path(g).suffix == ".png" else "gifs")
             pending = [done[c] for c in cells[len(rows):] if c in done]  # kept cells stay on disk
             write_csv(rows + pending, out / "results.csv", extra=extra)
-            write_rows([r for c in cells if c in episodes for r in episodes[c]],
-                       out / "episodes.csv", EPISODE_COLUMNS[:4] + extra + EPISODE_COLUMNS[4:])
+            write_csv([r for c in cells if c in episodes for r in episodes[c]],
+                      out / "episodes.csv", extra=extra, columns=EPISODE_COLUMNS)
             if len(rows) < len(cells):  # a job stopped early still leaves its table so far
                 publish(rows, f"\n{len(rows)} of {len(cells)} cells so far.\n")
         if pool is not None:

@@ -25,7 +25,6 @@ Modes: ``"evaluation"`` (one episode per world; it ends when every robot arrived
 from __future__ import annotations
 
 import dataclasses
-
 import functools
 
 import numpy as np

@@ -35,27 +35,18 @@ PAPER_ROBUST = {  # (perturbation, level) -> success %, srl_mpc N = 15
 }
 
 
-def write_csv(rows: list[dict], path: str | Path, extra: tuple[str, ...] = ()) -> Path:
-    """Write summary rows with the SPEC §8 columns (+ ``extra``, e.g. perturbation, level)."""
+def write_csv(rows: list[dict], path: str | Path, extra: tuple[str, ...] = (),
+              columns: tuple[str, ...] = COLUMNS) -> Path:
+    """Write rows with ``columns`` (default the SPEC §8 summary columns; e.g.
+    ``paired.EPISODE_COLUMNS`` for ``episodes.csv``) + ``extra`` (e.g. perturbation, level)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cols = list(COLUMNS) + list(extra)
+    cols = list(columns) + list(extra)
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{r[k]:.4g}" if isinstance(r.get(k), float) else r.get(k)) for k in cols})
-    return path
-
-
-def write_rows(rows: list[dict], path: str | Path, columns: tuple[str, ...]) -> Path:
-    """Write ``rows`` with exactly ``columns`` (e.g. ``episodes.csv``; missing values empty)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(columns), extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
     return path
 
 

@@ -416,11 +416,12 @@ class ParkedDetour:
         """
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
-        planned = set(range(self.b) if worlds is None else (int(w) for w in worlds))
-        # Only the robots that detour at this step keep a path (``commit_m``); ``_committed``
-        # reads the last step's.
-        self._last_paths = self._paths
-        self._paths = {k: v for k, v in self._paths.items() if k[0] not in planned}
+        if self.commit_m > 0:
+            # Only the robots that detour at this step keep a path; ``_committed`` reads the
+            # last step's.
+            planned = set(range(self.b) if worlds is None else (int(w) for w in worlds))
+            self._last_paths = self._paths
+            self._paths = {k: v for k, v in self._paths.items() if k[0] not in planned}
         near = self._near_static(pos, goal, radius, active, stopped, robot_vertices,
                                  obstacle_polys, line_start, known)
         jobs = []  # (world, stopped set, robots): each robot plans round its world's set
