@@ -11,6 +11,7 @@ from srl_mpc_tensordict.config import Formulation
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.guidance.detour import ParkedDetour
 from srl_mpc_tensordict.perception.transforms import find_perception
+from test_grid_search import scipy_graph
 
 RADIUS, MARGIN = 0.3, 0.1
 
@@ -304,10 +305,10 @@ def test_bounded_search_gives_the_full_searchs_path():
         planner._clears[0][key] = planner._clearance(0, np.zeros(0, bool), None, polys)
         start, goal = rng.uniform(0.0, 10.0, size=(2, 2))
         thr = 0.45
-        pred = planner._field(0, 0, key, goal, thr, start)
+        pred = planner._field(0, 0, key, goal, thr, start).pred  # settled along the path
         gi, gj = planner._cells(goal)
-        _, full = dijkstra(planner._graph(0, key, thr), indices=gi * planner.size + gj,
-                           return_predecessors=True)
+        _, full = dijkstra(scipy_graph(planner, planner._costs(0, key, thr)),
+                           indices=gi * planner.size + gj, return_predecessors=True)
         si, sj = planner._cells(start)
 
         def chain(p, node=si * planner.size + sj):
@@ -335,15 +336,15 @@ def test_a_path_is_planned_again_only_when_the_clearance_moves_beyond_replan_m()
     # The re-planned field is the one a fresh planner finds for that clearance.
     fresh = ParkedDetour(1, 1, margin_m=MARGIN)
     fresh._clears[0][key] = planner._clears[0][key]
-    np.testing.assert_array_equal(moved, fresh._field(0, 0, key, goal, 0.55, start))
+    np.testing.assert_array_equal(moved.finish(), fresh._field(0, 0, key, goal, 0.55, start).finish())
     # The search stops at the cost of a path from the robot: a robot that then leaves the
     # searched region gets a new search.
     near, far = np.array([7.6, 5.0]), np.array([1.0, 1.0])
     node = lambda p: int(planner._cells(p) @ [planner.size, 1])
     short = planner._field(0, 1 - 1, key, np.array([8.0, 5.0]), 0.2, near)
-    assert short[node(near)] >= 0 and short[node(far)] < 0
+    assert short.reaches(node(near)) and not short.reaches(node(far))
     again = planner._field(0, 0, key, np.array([8.0, 5.0]), 0.2, far)
-    assert again is not short and again[node(far)] >= 0
+    assert again is not short and again.reaches(node(far))
 
 
 def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_line_bound():
@@ -371,9 +372,11 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
     assert tag[0] != first[0][0] and limit < line  # planned again, stopped sooner
     thr = tag[2]
     g_node = int(planner._cells(goal[0, 0]) @ [planner.size, 1])
-    _, full = dijkstra(planner._graph(0, tag[0], thr), indices=g_node, return_predecessors=True)
+    _, full = dijkstra(scipy_graph(planner, planner._costs(0, tag[0], thr)), indices=g_node,
+                       return_predecessors=True)
 
     def chain(p, start):
+        p = p if isinstance(p, np.ndarray) else p.pred  # a search: settled along the path
         node = int(planner._cells(start) @ [planner.size, 1])
         out = [node]
         while p[node] >= 0:
@@ -383,11 +386,12 @@ def test_replan_after_a_robot_parks_stops_at_the_old_path_and_extends_to_the_lin
 
     assert chain(pred, pos[0, 0]) == chain(full, pos[0, 0])
     far = np.array([0.5, 9.5])  # beyond the shorter search, within the line's
-    assert pred[int(planner._cells(far) @ [planner.size, 1])] < 0
+    assert not pred.reaches(int(planner._cells(far) @ [planner.size, 1]))
     extended = planner._field(0, 0, tag[0], goal[0, 0], thr, far)
     assert planner._fields[(0, 0)][3] == line
     assert chain(extended, far) == chain(full, far)
-    np.testing.assert_array_equal(extended[pred >= 0], pred[pred >= 0])
+    shorter, longer = pred.finish(), extended.finish()
+    np.testing.assert_array_equal(longer[shorter >= 0], shorter[shorter >= 0])
 
 
 def test_sight_checks_of_many_segments_equal_each_segment_checked_alone():
@@ -540,7 +544,7 @@ def test_keep_path_skips_the_search_only_while_the_path_stays_shortest():
         known = stopped[0].tobytes()
         thr = planner._fields[(0, 0)][0][2]
         s, g = (int(planner._cells(p) @ [planner.size, 1]) for p in (start, goal_xy))
-        dist = dijkstra(planner._graph(0, known, thr), indices=g)
+        dist = dijkstra(scipy_graph(planner, planner._costs(0, known, thr)), indices=g)
         return planner._path_cost(pred, planner._clears[0][known], thr, s, g), dist[s]
 
     stopped = np.array([[False] + [True] * 5 + [False, False]])

@@ -31,8 +31,10 @@ A goal next to a parked robot (goals only keep 0.1 m between footprints, less th
 be out of reach for a robot that keeps its d_safe. With ``goal_shift_m`` > 0 such a goal moves,
 within that radius (below the 0.3 m arrival radius), to where the clearance is largest.
 
-scipy's csgraph Dijkstra and ndimage's Euclidean distance transform do the graph search and the
-clearance map; shapely rasterises the polygons. Everything is deterministic.
+The graph search is ``grid_search.GridSearch``: scipy's csgraph Dijkstra, bit for bit, compiled
+with numba as a bucket queue on the fixed grid and paused once the robot's cell is settled (a
+later step continues it). ndimage's Euclidean distance transform gives the clearance map; shapely rasterises the
+polygons. Everything is deterministic.
 
 Known limits: a stopped polygon that holds no cell centre (a footprint of about 0.1 m, ~0.1 % of
 random footprints) is not on the map, so the planner does not plan round it (the MPC still
@@ -48,9 +50,10 @@ import numpy as np
 import shapely
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from ..geometry.gsf import polygons_from_vertices
+from .grid_search import GridGraph, GridSearch
+from .sight import segments_blocked
 
 # 8-connected grid moves (the four forward ones; edges are added both ways).
 _MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
@@ -124,13 +127,15 @@ class ParkedDetour:
             length.append(np.full(src[-1].size, np.hypot(dx, dy) * self.cell))
         self._src, self._dst = np.concatenate(src), np.concatenate(dst)
         self._len = np.concatenate(length)
-        # One CSR structure for every grid graph: built once with the edge ids as data, so that a
-        # graph is its weights put in that order (the same matrix scipy's COO → CSR gives, without
-        # the sort on every re-plan).
+        # One CSR structure for every grid graph (the one scipy's COO → CSR gives), built once
+        # with the edge ids as data: ``order`` puts per-edge values in its entry order. The
+        # search reads each entry's weight as half its length × the sum of its two cells' costs.
         m = self.size * self.size
         tpl = csr_matrix((np.arange(1.0, 2 * self._src.size + 1),
                           (np.r_[self._src, self._dst], np.r_[self._dst, self._src])), shape=(m, m))
-        self._csr = (tpl.indices, tpl.indptr, tpl.data.astype(np.int64) - 1)
+        order = tpl.data.astype(np.int64) - 1
+        self._grid = GridGraph.from_csr(tpl.indptr, tpl.indices,
+                                        np.r_[self._len, self._len][order] * 0.5)
         self.reset()
 
     def reset(self, worlds=None) -> None:
@@ -210,26 +215,24 @@ class ParkedDetour:
         sq = maps[0] if len(maps) == 1 else np.minimum.reduce(maps)
         return np.maximum(np.sqrt(sq.astype(np.float64)) * self.cell - 0.5 * self.cell, 0.0)
 
-    def _graph(self, bi: int, known: bytes, thr: float) -> csr_matrix:
-        """The grid graph of world ``bi`` round the stopped set ``known`` for clearance ``thr``
-        (cached while that set is in use; robots that know the same set and need the same
-        clearance share it)."""
+    def _costs(self, bi: int, known: bytes, thr: float) -> np.ndarray:
+        """(size²,) cost factor of every cell of world ``bi`` round the stopped set ``known`` for
+        clearance ``thr``: ``penalty`` closer than ``thr``, else 1 (cached while that set is in
+        use; robots that know the same set and need the same clearance share it). An edge of the
+        grid graph costs its length × the mean of its two cells' factors."""
         key = (bi, "graph", known, round(thr, 6))
         cached = self._fields.get(key)
         if cached is not None:
             return cached[1]
         cost = np.where(self._clears[bi][known] < thr, self.penalty, 1.0).ravel()
-        w = self._len * 0.5 * (cost[self._src] + cost[self._dst])
-        m = self.size * self.size
-        indices, indptr, order = self._csr
-        graph = csr_matrix((np.r_[w, w][order], indices, indptr), shape=(m, m))
-        self._fields[key] = (known, graph)
-        return graph
+        self._fields[key] = (known, cost)
+        return cost
 
     def _field(self, bi: int, i: int, known: bytes, goal: np.ndarray, thr: float,
-               start: np.ndarray) -> np.ndarray:
-        """(size², ) predecessor of every cell within reach on its shortest path to ``goal``
-        (−9999 at the goal and beyond reach), from scipy's Dijkstra rooted at the goal cell.
+               start: np.ndarray) -> GridSearch:
+        """The Dijkstra search rooted at ``goal``'s cell that gives the robot at ``start`` its
+        path: its ``pred`` holds the predecessor of every settled cell on its shortest path to
+        the goal (−9999 at the goal), and ``start``'s cell is settled when it is within reach.
 
         Dijkstra stops at the cost of one known path from ``start``'s cell (the grid line to the
         goal): every cell on the shortest path from there costs less, so the path is the one the
@@ -251,13 +254,13 @@ class ParkedDetour:
         s_node, g_node = si * self.size + sj, gi * self.size + gj
         if (cached is not None and cached[0][:2] == tag[:2]
                 and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9):
-            if cached[1][s_node] >= 0 or s_node == g_node:
+            if cached[1].reaches(s_node):
                 return cached[1]
             if cached[3] < cached[2]:  # searched to the previous path only: on to the line
-                pred = self._search(bi, known, cached[0][2], g_node, cached[2])
-                self._fields[key] = (cached[0], pred, cached[2], cached[2], clear)
-                if pred[s_node] >= 0:
-                    return pred
+                search = self._search(bi, known, cached[0][2], g_node, cached[2])
+                self._fields[key] = (cached[0], search, cached[2], cached[2], clear)
+                if search.reaches(s_node):
+                    return search
         elif (self.keep_path and cached is not None and cached[0][1] == tag[1]
               and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
               and self._still_shortest(cached, clear, s_node, g_node)):
@@ -269,9 +272,10 @@ class ParkedDetour:
         if previous is not None and previous[0][1] == tag[1]:
             cost = self._path_cost(previous[1], clear, thr, s_node, g_node)
             limit = min(line, cost * (1 + _SLACK) + _SLACK)
-        pred = self._search(bi, known, thr, g_node, limit)
-        self._fields[key] = (tag, pred, line, limit, clear)
-        return pred
+        search = self._search(bi, known, thr, g_node, limit)
+        search.reaches(s_node)  # settles the robot's cell: its path is final
+        self._fields[key] = (tag, search, line, limit, clear)
+        return search
 
     def _still_shortest(self, cached: tuple, clear: np.ndarray, s_node: int, g_node: int) -> bool:
         """Whether the path that field ``cached`` gives from ``s_node`` is still a shortest one on
@@ -281,12 +285,10 @@ class ParkedDetour:
         Dijkstra's field holds shortest paths on its own graph. On ``clear`` no edge costs less,
         so a path whose cells all keep the cost they had (none has come within the clearance the
         field was planned for) costs what it did, and no other path costs less."""
-        tag, pred, clear0 = cached[0], cached[1], cached[4]
-        if not (pred[s_node] >= 0 or s_node == g_node):
-            return False
+        tag, search, clear0 = cached[0], cached[1], cached[4]
         if not (clear <= clear0).all():  # the set is not a superset of the planned one
             return False
-        cells = self._trace(pred, s_node, g_node)
+        cells = self._trace(search, s_node, g_node)
         if cells is None:
             return False
         thr = tag[2]
@@ -294,9 +296,12 @@ class ParkedDetour:
         return not ((clear[ci, cj] < thr) & (clear0[ci, cj] >= thr)).any()
 
     @staticmethod
-    def _trace(pred: np.ndarray, s_node: int, g_node: int) -> np.ndarray | None:
-        """(L,) the cells of the path field ``pred`` gives from ``s_node`` to ``g_node``, both
+    def _trace(search: GridSearch, s_node: int, g_node: int) -> np.ndarray | None:
+        """(L,) the cells of the path ``search`` gives from ``s_node`` to ``g_node``, both
         included (None if it gives none)."""
+        if not search.reaches(s_node):
+            return None
+        pred = search.pred
         nodes, node = [s_node], s_node
         while node != g_node:
             node = int(pred[node])
@@ -305,13 +310,12 @@ class ParkedDetour:
             nodes.append(node)
         return np.array(nodes)
 
-    def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float) -> np.ndarray:
-        """scipy's Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr``,
-        rooted at ``g_node`` and stopped at cost ``limit``: the predecessor field."""
+    def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float) -> GridSearch:
+        """Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr``, rooted at
+        ``g_node`` and stopped at cost ``limit`` (not run yet: it runs as far as it is asked)."""
         self.searches += 1
-        _, pred = dijkstra(self._graph(bi, known, thr), indices=g_node, return_predecessors=True,
-                           limit=limit * (1 + 1e-9) + 1e-9)
-        return pred
+        return GridSearch(self._grid, self._costs(bi, known, thr), g_node,
+                          limit * (1 + 1e-9) + 1e-9, cost_bounds=(1.0, self.penalty))
 
     def _line_cost(self, clear: np.ndarray, thr: float, a, b) -> float:
         """Cost, in the grid graph for clearance ``thr``, of the 8-connected grid line from cell
@@ -325,11 +329,11 @@ class ParkedDetour:
         cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
         return self._chain_cost(clear, thr, ci, cj)
 
-    def _path_cost(self, pred: np.ndarray, clear: np.ndarray, thr: float, s_node: int,
+    def _path_cost(self, search: GridSearch, clear: np.ndarray, thr: float, s_node: int,
                    g_node: int) -> float:
-        """Cost, in the grid graph for clearance ``thr`` over ``clear``, of the path the
-        predecessor field ``pred`` gives from ``s_node`` to ``g_node`` (inf if it gives none)."""
-        cells = self._trace(pred, s_node, g_node)
+        """Cost, in the grid graph for clearance ``thr`` over ``clear``, of the path ``search``
+        gives from ``s_node`` to ``g_node`` (inf if it gives none)."""
+        cells = self._trace(search, s_node, g_node)
         if cells is None:
             return math.inf
         return self._chain_cost(clear, thr, cells // self.size, cells % self.size)
@@ -348,9 +352,6 @@ class ParkedDetour:
         half cell from its start, independently of the others. ``clear`` is one clearance map,
         or a list of maps with ``which`` (E,) the map of each segment."""
         start = np.broadcast_to(start, ends.shape)
-        seg = ends - start
-        length = np.linalg.norm(seg, axis=-1)
-        step = 0.5 * self.cell
         e_all = ends.shape[0]
         thr = np.broadcast_to(np.asarray(thr, dtype=np.float64).reshape(-1), (e_all,))
         if which is None:
@@ -358,25 +359,10 @@ class ParkedDetour:
         else:
             flat = self._stacked(clear)
             base = np.asarray(which, dtype=np.int64) * (self.size * self.size)
-        out = np.zeros(e_all, dtype=bool)
-        # Segments of similar length share one grid of samples. A segment's samples past its
-        # end all clip to its end point, so it is sampled at the same points as alone.
-        counts = np.ceil(length / step).astype(np.int64) + 1
-        order = np.argsort(counts, kind="stable")
-        counts = counts[order]
-        lo = 0
-        while lo < e_all:
-            hi = int(np.searchsorted(counts, max(2 * int(counts[lo]), 8), side="right"))
-            rows = order[lo:hi]
-            k = np.arange(int(counts[hi - 1]))
-            t = np.minimum(k[None, :] * step / np.maximum(length[rows], 1e-12)[:, None], 1.0)
-            xy = start[rows][:, None, :] + t[..., None] * seg[rows][:, None, :]  # (E', S, 2)
-            ij = self._cells(xy)
-            c = flat[base[rows][:, None] + ij[..., 0] * self.size + ij[..., 1]]
-            floor = np.minimum(thr[rows][:, None], np.minimum(c[:, :1], c[:, -1:]))
-            # Half a cell of slack: the sampled clearance is a nearest-cell value.
-            out[rows] = (c < floor - 0.5 * self.cell).any(-1)
-            lo = hi
+        out = np.empty(e_all, dtype=bool)
+        # Compiled: each segment stops at its first sample that fails (``sight.py``).
+        segments_blocked(flat, base, self.size, self.lo, self.cell, np.ascontiguousarray(start),
+                         np.ascontiguousarray(ends), np.ascontiguousarray(thr), out)
         return out
 
     def _stacked(self, maps: list) -> np.ndarray:
@@ -565,7 +551,7 @@ class ParkedDetour:
             pts = self.lo + self.cell * np.stack([old // self.size, old % self.size], -1)
             dist = np.linalg.norm(pts - ps[e], axis=-1)
             k = int(np.argmin(dist))
-            if dist[k] <= self.commit_m and (preds[e][old[k]] >= 0 or old[k] == g_nodes[e]):
+            if dist[k] <= self.commit_m and preds[e].reaches(int(old[k])):
                 cand.append(e)
                 anchors.append(old[k])
         if cand:
@@ -599,7 +585,8 @@ class ParkedDetour:
     def _aim_many(self, preds: list, clear, ps: np.ndarray, gs: np.ndarray, thrs: np.ndarray,
                   which: np.ndarray | None = None, robots: tuple | None = None) -> np.ndarray:
         """(E, 2) aim points of E robots at ``ps`` heading for ``gs`` with needed clearances
-        ``thrs``, each along its own field ``preds[e]``: the farthest point of the first
+        ``thrs``, each along its own search ``preds[e]`` (a ``GridSearch`` that has settled the
+        robot's cell, see ``_field``): the farthest point of the first
         ``lookahead_m`` of its path that is in sight (on map ``clear``, or ``clear[which[e]]``).
 
         The sight checks of all robots go through one ``_blocked`` call per stage (each segment
@@ -615,7 +602,7 @@ class ParkedDetour:
             ci, cj = self._committed(preds, clear, ps, thrs, which, robots, ci, cj, gi * self.size + gj)
         # Every robot's path, traced along its own predecessors in one array pass per step: a
         # robot stops at the goal cell (−9999, or cut off, which the finite costs rule out).
-        stack = np.stack(preds)  # (E, size²)
+        stack = np.stack([p.pred for p in preds])  # (E, size²); settled along every path
         rows_e = np.arange(e_all)
         node = ci * self.size + cj
         nodes = np.empty((e_all, steps), dtype=np.int64)
