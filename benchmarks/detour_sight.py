@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""The detour's sight checks (``ParkedDetour._blocked``) against the plain one-grid version.
+"""The detour's sight checks (``ParkedDetour._blocked``, compiled in ``guidance/sight.py``)
+against the plain numpy version (one sample grid for all segments).
 
     python benchmarks/detour_sight.py [--robots 25] [--num-envs 16] [--steps 30] [--repeats 7]
 
@@ -12,15 +13,13 @@ give the same answers.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import numpy as np
 import torch
+from _planner_run import drive_straight, parse_args
 
-from srl_mpc_tensordict import keys as K
-from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.guidance.detour import ParkedDetour
 
 
@@ -56,25 +55,14 @@ def record(n: int, b: int, steps: int) -> tuple[ParkedDetour, list]:
 
     ParkedDetour._blocked = spy
     try:
-        env = make_env("random_polygon", n_robots=n, num_envs=b, seed=100)
-        td = env.reset()
-        act = torch.tensor([0.8, 0.0]).expand(b, n, 2).clone()
-        for _ in range(steps):
-            td.set(K.ACTION, act)
-            td = env.step(td)["next"]
+        drive_straight(n, b, steps)
     finally:
         ParkedDetour._blocked = original
     return ParkedDetour(b, n), calls
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--robots", type=int, default=25)
-    p.add_argument("--num-envs", type=int, default=16)
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--repeats", type=int, default=7)
-    args = p.parse_args()
+    args = parse_args(__doc__, repeats=7)
     torch.set_num_threads(1)
     planner, calls = record(args.robots, args.num_envs, args.steps)
     variants = {"plain": lambda *c: plain_blocked(planner, *c), "_blocked": planner._blocked}
