@@ -156,3 +156,20 @@ def test_obstacles_are_neighbours_with_index_after_robots():
     g = _gsf_for([[0, 0, 0], [0, 5, 0]], [SQUARE, SQUARE], obstacles=[obstacle])
     assert g.neighbor[0, 0, 0] == 2  # robots 0..1, then the obstacle part
     assert math.isclose(float(g.distance[0, 0, 0, 0]), 1.5, abs_tol=1e-9)
+
+
+def test_polygons_from_vertices_are_shapelys_bit_for_bit():
+    """The ragged-array construction gives shapely.polygons' geometries: the same closed rings,
+    coordinate for coordinate, and so the same GEOS distances (padded footprints included)."""
+    rng = np.random.default_rng(7)
+    feet = pad_polygons([random_polygon(rng) for _ in range(24)])  # (24, V, 2), padded
+    states = np.c_[rng.uniform(0, 10, (24, 2)), rng.uniform(-math.pi, math.pi, 24)]
+    world = to_world(torch.as_tensor(feet), torch.as_tensor(states)).numpy().reshape(2, 3, 4, -1, 2)
+    ours = polygons_from_vertices(world)
+    ref = shapely.polygons(np.ascontiguousarray(world))
+    assert ours.shape == ref.shape == (2, 3, 4)
+    assert np.array_equal(shapely.get_coordinates(ours.ravel()), shapely.get_coordinates(ref.ravel()))
+    assert shapely.equals_exact(ours, ref, tolerance=0.0).all()
+    a, b = ours.ravel()[:12], ours.ravel()[12:]
+    assert np.array_equal(shapely.distance(a, b), shapely.distance(ref.ravel()[:12], ref.ravel()[12:]))
+    assert polygons_from_vertices(world[:0]).shape == (0, 3, 4)

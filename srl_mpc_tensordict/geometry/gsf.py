@@ -40,9 +40,19 @@ class GSF:
 
 
 def polygons_from_vertices(world_vertices: np.ndarray) -> np.ndarray:
-    """Shapely polygons from ``(..., V, 2)`` world vertices; returns an object array of shape (...)."""
-    flat = np.ascontiguousarray(world_vertices.reshape(-1, *world_vertices.shape[-2:]))
-    return shapely.polygons(flat).reshape(world_vertices.shape[:-2])
+    """Shapely polygons from ``(..., V, 2)`` world vertices; returns an object array of shape (...).
+
+    The same polygons as ``shapely.polygons(world_vertices)`` (each ring closed by repeating its
+    first vertex, coordinates bit for bit), built from one ragged coordinate array: about twice
+    as fast for the thousands of footprints the GSFs need per step."""
+    lead, (v, dim) = world_vertices.shape[:-2], world_vertices.shape[-2:]
+    flat = np.asarray(world_vertices, dtype=np.float64).reshape(-1, v, dim)
+    p = flat.shape[0]
+    if p == 0 or v == 0 or dim != 2:  # shapely's own checks and messages
+        return shapely.polygons(np.ascontiguousarray(flat)).reshape(lead)
+    rings = np.concatenate([flat, flat[:, :1]], 1).reshape(-1, 2)
+    offsets = (np.arange(p + 1, dtype=np.int64) * (v + 1), np.arange(p + 1, dtype=np.int64))
+    return shapely.from_ragged_array(shapely.GeometryType.POLYGON, rings, offsets).reshape(lead)
 
 
 def _check_backend(backend: str) -> None:
@@ -322,7 +332,7 @@ def compute_gsf(
         distance_horizon: steps used for ranking.
         signed_overlap: report Φ(μ̄) < 0 instead of 0 for overlapping pairs.
         robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (built if None;
-            unused with ``backend="torch"``).
+            unused with ``backend="torch"``; step 0 is never read and may be None).
         obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world`` (likewise).
         visible: optional ``(B, N, N + M)`` bool, the objects each robot senses (the others are
             never its neighbours; ``geometry/sensing.py``). Default: all.
@@ -344,7 +354,9 @@ def compute_gsf(
         world = _step_world(robot_world, obstacle_world)  # (B, O, T+1, V', 2)
     else:
         if robot_geoms is None:
-            robot_geoms = polygons_from_vertices(robot_world.detach().cpu().numpy())
+            # Step 0 (the current pose) is never paired: steps 1..T only.
+            robot_geoms = np.empty((b, n, t1), dtype=object)
+            robot_geoms[:, :, 1:] = polygons_from_vertices(robot_world[:, :, 1:].detach().cpu().numpy())
         if m and obstacle_geoms is None:
             obstacle_geoms = polygons_from_vertices(obstacle_world.detach().cpu().numpy())
         # Object geometry per step: (B, O, T+1); static obstacles repeat across steps.

@@ -331,7 +331,8 @@ class Perceiver:
         robot_geoms = None
         if worlds is not None and f.gsf_backend == "shapely":
             robot_geoms = np.empty(robot_world.shape[:3], dtype=object)
-            robot_geoms[worlds.numpy()] = polygons_from_vertices(robot_world[worlds].numpy())
+            robot_geoms[worlds.numpy(), :, 1:] = polygons_from_vertices(  # step 0 is unread
+                robot_world[worlds][:, :, 1:].numpy())
         gsf = compute_gsf(robot_world, sc.footprint, nominal_states,
                           sc.obstacles if sc.n_obstacles else None,
                           active if worlds is None else active & worlds[:, None],
