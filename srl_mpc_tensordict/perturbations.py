@@ -140,15 +140,11 @@ class NeighbourPositionNoise:
         nominal = nominal_states[:, None].repeat(1, n, 1, 1, 1)
         nominal[..., :2] += eps[:, :, :, None, :]
         rows = torch.eye(n, dtype=torch.bool)[None] & active[:, :, None]  # world (b, i): row i
-        obstacles, obstacle_geoms = None, None
-        if scene.n_obstacles:
-            obstacles = scene.obstacles.repeat_interleave(n, 0)
-            obstacle_geoms = np.repeat(scene.obstacle_geoms, n, axis=0)
+        obstacles = scene.obstacles.repeat_interleave(n, 0) if scene.n_obstacles else None
         f = formulation
         gsf = compute_gsf(world.reshape(b * n, n, t1, v, 2), scene.footprint.repeat_interleave(n, 0),
                           nominal.reshape(b * n, n, t1, 3), obstacles, rows.reshape(b * n, n),
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                          obstacle_geoms=obstacle_geoms,
                           visible=None if visible is None else visible.repeat_interleave(n, 0),
                           backend=f.gsf_backend)
         ar = torch.arange(n)

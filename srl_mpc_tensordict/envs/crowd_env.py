@@ -37,7 +37,7 @@ from .. import keys as K
 from ..config import Formulation, ParamSpace, RewardConfig, RobotLimits, check_int
 from ..dynamics import apply_command_limits, unicycle_step
 from ..geometry.ccd import swept_contact, swept_discs_near
-from ..geometry.gsf import nearest_and_contact, polygons_from_vertices
+from ..geometry.gsf import nearest_and_contact, object_vertex_counts, polygons_from_vertices
 from ..geometry.polygon import pad_polygons, random_polygon, to_world
 from ..perception.perceiver import Scene
 from .reward import crowd_reward
@@ -515,17 +515,13 @@ class PolygonCrowdEnv(EnvBase):
 
     def _nearest(self, world_v: torch.Tensor, worlds: torch.Tensor | None = None):
         """``(B, N)`` distance to the nearest object [m] and contact; with ``worlds`` ((B,) bool)
-        only those worlds are computed (the others are inf / False)."""
-        if worlds is None:
-            geoms = polygons_from_vertices(world_v.numpy())
-            rows = None
-        else:
-            geoms = np.empty(world_v.shape[:2], dtype=object)
-            geoms[worlds.numpy()] = polygons_from_vertices(world_v[worlds].numpy())
-            rows = worlds[:, None].expand(-1, self.n_robots)
-        if self.n_obstacles:
-            geoms = np.concatenate([geoms, self._obstacle_geoms], 1)
-        return nearest_and_contact(self._all_world_vertices(world_v), geoms, self.n_robots, rows)
+        only those worlds are computed (the others are inf / False). GEOS's distances, from the
+        vertices (``geometry/geos_distance.py``)."""
+        rows = None if worlds is None else worlds[:, None].expand(-1, self.n_robots)
+        counts = object_vertex_counts(self.n_robots, world_v.shape[-2], self.n_obstacles,
+                                      self.obstacle_vertices)
+        return nearest_and_contact(self._all_world_vertices(world_v), None, self.n_robots, rows,
+                                   n_vertices=counts)
 
     def scene(self) -> Scene:
         """The raw physical state of every world, as the perception reads it (a view)."""

@@ -12,7 +12,7 @@ every point of a body moves at most ``D = |p1 − p0| + |θ1 − θ0| · r`` per
 footprint's largest vertex distance from the reference point, which bounds every point of a
 convex polygon), so the distance of a pair can shrink at most at rate ``D_a + D_b``. From a
 distance d above the threshold h, no contact is possible before τ + (d − h) / (D_a + D_b); the
-check jumps there and measures again (``shapely.distance``). It stops with a contact when the
+check jumps there and measures again (GEOS's distance, ``geos_distance.py``). It stops with a contact when the
 distance is within ``tol`` of h, and with none when τ reaches 1. So:
 
 - a contact (distance ≤ h at some τ) is never missed;
@@ -27,10 +27,9 @@ world frame) is a body with the zero pose at both ends.
 
 from __future__ import annotations
 
-import numpy as np
-import shapely
 import torch
 
+from .geos_distance import polygon_distance
 from .polygon import to_world
 
 
@@ -86,8 +85,7 @@ def swept_contact(body_a: torch.Tensor, a0: torch.Tensor, a1: torch.Tensor,
         t = tau[idx]
         wa = to_world(body_a[idx], _pose(a0[idx], a1[idx], t)).numpy()
         wb = to_world(body_b[idx], _pose(b0[idx], b1[idx], t)).numpy()
-        d = torch.as_tensor(shapely.distance(shapely.polygons(np.ascontiguousarray(wa)),
-                                             shapely.polygons(np.ascontiguousarray(wb))))
+        d = torch.as_tensor(polygon_distance(wa, wb))  # GEOS's, compiled
         close = d <= threshold + tol
         if not include_end:
             close &= t < 1.0

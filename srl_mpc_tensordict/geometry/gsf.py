@@ -1,10 +1,11 @@
 """Geometric separation features (GSFs, SPEC §3) and collision checks, vectorised with shapely 2.
 
 Objects of one world are indexed robots first (``0..N-1``) then static obstacle parts
-(``N..N+M-1``). With the default ``backend="shapely"`` every exact distance comes from GEOS
-(``shapely.distance`` / ``shapely.shortest_line`` over arrays of geometries); ``backend="torch"``
-computes the same quantities from the padded vertex tensors (:func:`convex_shortest_diff`, no
-shapely objects). Either way torch prunes pairs that cannot be among the K closest, using
+(``N..N+M-1``). With the default ``backend="shapely"`` every exact distance is GEOS's: from the
+vertex tensors through ``geos_distance`` (GEOS's algorithm compiled, bit for bit, no shapely
+objects), or from shapely itself (``shapely.distance`` / ``shapely.shortest_line``) where the
+caller passes shapely polygons. ``backend="torch"`` computes the same quantities up to rounding
+from the padded vertex tensors (:func:`convex_shortest_diff`). Either way torch prunes pairs that cannot be among the K closest, using
 bounding discs about each polygon's vertex centroid (inside a convex polygon, so the centroid
 distance is an upper bound and centroid distance minus both radii a lower bound).
 """
@@ -18,6 +19,7 @@ import numpy as np
 import shapely
 import torch
 
+from .geos_distance import polygon_distance, polygon_shortest_diff
 from .polygon import separation_along
 
 BACKENDS = ("shapely", "torch")
@@ -167,17 +169,31 @@ def _candidate_pairs(
 
 def pair_distances(
     geoms: np.ndarray | None, pairs: torch.Tensor, n_objects: int, backend: str = "shapely",
-    world_vertices: torch.Tensor | None = None,
+    world_vertices: torch.Tensor | None = None, n_vertices: np.ndarray | None = None,
 ) -> np.ndarray | torch.Tensor:
-    """Exact distances [m] for pairs (b, i, j): ``(P,)`` numpy from the ``(B, O)`` geometry array
-    ``geoms`` (``backend="shapely"``), or a ``(P,)`` tensor from the ``(B, O, V, 2)`` padded
-    ``world_vertices`` (``backend="torch"``, ``geoms`` unused)."""
+    """Exact distances [m] for pairs (b, i, j) of objects.
+
+    ``backend="shapely"``: a ``(P,)`` numpy array of GEOS's distances, from the ``(B, O)``
+    geometry array ``geoms`` with shapely, or (``geoms`` None) from the ``(B, O, V, 2)``
+    ``world_vertices`` with the compiled GEOS (object o is its first ``n_vertices[o]`` vertices,
+    default all V: the rings the polygons were built from). ``backend="torch"``: a ``(P,)``
+    tensor from ``world_vertices`` (``geoms`` unused)."""
     _check_backend(backend)
+    b, i, j = pairs.unbind(-1)
     if backend == "torch":
-        b, i, j = pairs.unbind(-1)
         return convex_shortest_diff(world_vertices[b, i], world_vertices[b, j])[1]
+    if geoms is None:
+        counts = (None, None) if n_vertices is None else (n_vertices[i.numpy()], n_vertices[j.numpy()])
+        wv = world_vertices.detach()
+        return polygon_distance(wv[b, i].numpy(), wv[b, j].numpy(), *counts)
     idx = pairs.cpu().numpy()
     return shapely.distance(geoms[idx[:, 0], idx[:, 1]], geoms[idx[:, 0], idx[:, 2]])
+
+
+def object_vertex_counts(n_robots: int, robot_v: int, n_obstacles: int, obstacle_w: int):
+    """(N + M,) int64: how many of an object's padded vertices are its own (robots V, obstacle
+    parts W), i.e. the rings their shapely polygons are built from."""
+    return np.r_[np.full(n_robots, robot_v), np.full(n_obstacles, obstacle_w)].astype(np.int64)
 
 
 def nearest_and_contact(
@@ -186,18 +202,22 @@ def nearest_and_contact(
     n_robots: int,
     rows: torch.Tensor | None = None,
     backend: str = "shapely",
+    n_vertices: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Current distance of each robot to its nearest object, and which robots touch one.
 
     Args:
         world_vertices: ``(B, O, V, 2)`` world vertices [m] of all objects (robots first), padded
             to V by repeating each polygon's last vertex.
-        geoms: ``(B, O)`` the same as shapely polygons (unused, may be None, with ``"torch"``).
+        geoms: ``(B, O)`` the same as shapely polygons, or None: GEOS's distances then come from
+            ``world_vertices`` through the compiled GEOS (unused with ``"torch"``).
         n_robots: N.
         rows: ``(B, N)`` bool robots to evaluate (default all).
-        backend: ``"shapely"`` (GEOS on ``geoms``) or ``"torch"`` (:func:`convex_shortest_diff` on
-            ``world_vertices``, no shapely objects); the same up to rounding, so contact can differ
-            only for pairs touching to within ~1e-16 m.
+        backend: ``"shapely"`` (GEOS) or ``"torch"`` (:func:`convex_shortest_diff` on
+            ``world_vertices``); the same up to rounding, so contact can differ only for pairs
+            touching to within ~1e-16 m.
+        n_vertices: optional ``(O,)`` own vertex count of each object (see
+            :func:`object_vertex_counts`; default all V).
 
     Returns:
         nearest ``(B, N)`` [m] (inf where not evaluated or no other object) and contact ``(B, N)``
@@ -211,20 +231,20 @@ def nearest_and_contact(
     nearest = torch.full((b, n_robots), float("inf"), dtype=world_vertices.dtype)
     if len(pairs):
         d = torch.as_tensor(pair_distances(geoms, pairs, world_vertices.shape[1], backend,
-                                           world_vertices), dtype=nearest.dtype)
+                                           world_vertices, n_vertices), dtype=nearest.dtype)
         flat = nearest.view(-1)
         flat.scatter_reduce_(0, pairs[:, 0] * n_robots + pairs[:, 1], d, reduce="amin")
     return nearest, nearest <= 0.0
 
 
 def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows, visible,
-          distance_horizon, backend: str = "shapely", world: torch.Tensor | None = None
-          ) -> torch.Tensor:
+          distance_horizon, backend: str = "shapely", world: torch.Tensor | None = None,
+          n_vertices: np.ndarray | None = None) -> torch.Tensor:
     """(B, N, N + M) each robot's minimum exact distance to each candidate object over steps
     k = 1..``distance_horizon`` (inf for objects pruned as never among its ``k_keep`` closest),
-    from ``geoms`` (B, O, T+1) polygons (``"shapely"``) or ``world`` (B, O, T+1, V, 2) vertices
-    (``"torch"``)."""
-    b, o = (geoms if backend == "shapely" else world).shape[:2]
+    from ``geoms`` (B, O, T+1) polygons (``"shapely"`` with shapely) or ``world``
+    (B, O, T+1, V, 2) vertices (``"shapely"`` compiled, with ``n_vertices``, or ``"torch"``)."""
+    b, o = (world if geoms is None else geoms).shape[:2]
     rank = torch.full((b, n, o), float("inf"), dtype=rob_center.dtype)
     for k in range(1, distance_horizon + 1):
         center = rob_center[:, :, k]
@@ -236,7 +256,7 @@ def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows
         if not len(pairs):
             continue
         d = pair_distances(None if geoms is None else geoms[:, :, k], pairs, o, backend,
-                           None if world is None else world[:, :, k])
+                           None if world is None else world[:, :, k], n_vertices)
         d = torch.as_tensor(d, dtype=rank.dtype)
         cur = rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]]
         rank[pairs[:, 0], pairs[:, 1], pairs[:, 2]] = torch.minimum(cur, d)
@@ -244,10 +264,12 @@ def _rank(geoms, rob_center, rob_radius, obs_center, obs_radius, n, k_keep, rows
 
 
 def _shortest_lines(geoms, bi, ii, jj, o: int, dtype, backend: str = "shapely",
-                    world: torch.Tensor | None = None) -> torch.Tensor:
+                    world: torch.Tensor | None = None, n_vertices: np.ndarray | None = None
+                    ) -> torch.Tensor:
     """(P, T, 2) ego point − neighbour point of the shortest line for each pair (bi, ii, jj) at
-    steps k = 1..T, from ``geoms`` (B, O, T+1) polygons with shapely (``"shapely"``) or from
-    ``world`` (B, O, T+1, V, 2) vertices with :func:`convex_shortest_diff` (``"torch"``)."""
+    steps k = 1..T: GEOS's (``"shapely"``), from ``geoms`` (B, O, T+1) polygons with shapely or
+    from ``world`` (B, O, T+1, V, 2) vertices (own counts ``n_vertices``) with the compiled GEOS;
+    or :func:`convex_shortest_diff`'s on ``world`` (``"torch"``)."""
     # Most kNN relations are mutual and the shortest line of (i, j) is that of (j, i) reversed:
     # solve each unordered pair once.
     lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
@@ -261,6 +283,16 @@ def _shortest_lines(geoms, bi, ii, jj, o: int, dtype, backend: str = "shapely",
         nbr = world[ub[:, None], uc[:, None], ks[None, :]].reshape(-1, v, 2)
         diff = convex_shortest_diff(ego, nbr)[0].to(dtype).view(len(codes), horizon, 2)
         return diff[inverse] * sign
+    if geoms is None:  # GEOS compiled, on the vertices
+        horizon, v = world.shape[2] - 1, world.shape[-2]
+        ub, ua, uc = codes // (o * o), (codes // o) % o, codes % o
+        ks = torch.arange(1, horizon + 1)
+        ego = world[ub[:, None], ua[:, None], ks[None, :]].reshape(-1, v, 2).numpy()
+        nbr = world[ub[:, None], uc[:, None], ks[None, :]].reshape(-1, v, 2).numpy()
+        counts = (None, None) if n_vertices is None else (
+            np.repeat(n_vertices[ua.numpy()], horizon), np.repeat(n_vertices[uc.numpy()], horizon))
+        diff = torch.as_tensor(polygon_shortest_diff(ego, nbr, *counts)[0], dtype=dtype)
+        return diff.view(len(codes), horizon, 2)[inverse] * sign
     horizon = geoms.shape[2] - 1
     ub = (codes // (o * o)).numpy()
     ua = ((codes // o) % o).numpy()
@@ -331,9 +363,12 @@ def compute_gsf(
         n_neighbors: K.
         distance_horizon: steps used for ranking.
         signed_overlap: report Φ(μ̄) < 0 instead of 0 for overlapping pairs.
-        robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (built if None;
-            unused with ``backend="torch"``; step 0 is never read and may be None).
-        obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world`` (likewise).
+        robot_geoms: optional ``(B, N, T+1)`` shapely polygons of ``robot_world`` (step 0 is
+            never read and may be None): with ``backend="shapely"``, GEOS's answers then come
+            from shapely on them; without, from the compiled GEOS on the vertex tensors (the
+            same doubles, ``tests/test_geos_distance.py``). Unused with ``backend="torch"``.
+        obstacle_geoms: optional ``(B, M)`` shapely polygons of ``obstacle_world`` (read only
+            with ``robot_geoms``; built there if None).
         visible: optional ``(B, N, N + M)`` bool, the objects each robot senses (the others are
             never its neighbours; ``geometry/sensing.py``). Default: all.
         backend: ``"shapely"`` (GEOS on shapely polygons) or ``"torch"``
@@ -349,14 +384,13 @@ def compute_gsf(
     horizon = t1 - 1
     dtype = robot_world.dtype
     m = 0 if obstacle_world is None else obstacle_world.shape[1]
-    geoms = world = None
-    if backend == "torch":
+    geoms = world = counts = None
+    if backend == "torch" or robot_geoms is None:
         world = _step_world(robot_world, obstacle_world)  # (B, O, T+1, V', 2)
+        if backend == "shapely":  # GEOS compiled: each object's own ring
+            counts = object_vertex_counts(n, robot_world.shape[-2], m,
+                                          obstacle_world.shape[-2] if m else 0)
     else:
-        if robot_geoms is None:
-            # Step 0 (the current pose) is never paired: steps 1..T only.
-            robot_geoms = np.empty((b, n, t1), dtype=object)
-            robot_geoms[:, :, 1:] = polygons_from_vertices(robot_world[:, :, 1:].detach().cpu().numpy())
         if m and obstacle_geoms is None:
             obstacle_geoms = polygons_from_vertices(obstacle_world.detach().cpu().numpy())
         # Object geometry per step: (B, O, T+1); static obstacles repeat across steps.
@@ -379,7 +413,7 @@ def compute_gsf(
 
     rank = _rank(geoms, rob_center, rob_radius, obs_center if m else None,
                  obs_radius if m else None, n, k_keep, rows, visible, distance_horizon,
-                 backend, world)
+                 backend, world, counts)
     kk = min(k_keep, n + m - 1)
     top = rank.topk(kk, dim=-1, largest=False)
     valid = torch.isfinite(top.values)
@@ -391,7 +425,7 @@ def compute_gsf(
     bi, ii, slot = sel[:, 0], sel[:, 1], sel[:, 2]
     jj = neighbor[bi, ii, slot]
     # ego point − neighbour point
-    diff = _shortest_lines(geoms, bi, ii, jj, n + m, dtype, backend, world)
+    diff = _shortest_lines(geoms, bi, ii, jj, n + m, dtype, backend, world, counts)
     dist = diff.norm(dim=-1)
     mu = diff / dist.clamp_min(1e-12)[..., None]
 

@@ -34,16 +34,14 @@ predicts with the env's model (unicycle, Δt steps, the same limits and arrival 
 ``evaluate`` checks that).
 
 Geometry: swept bounding discs in torch select the (pair, step) entries that can come within the
-margin; shapely measures those exactly (``shapely.distance`` at the control instants, conservative
-advancement in between, tolerance ``tol_m``).
+margin; GEOS's distance measures those exactly (compiled, ``geometry/geos_distance.py``): at the
+control instants, and by conservative advancement in between (tolerance ``tol_m``).
 """
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
-import shapely
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -58,6 +56,7 @@ from ..dynamics import (
     unicycle_step,
 )
 from ..geometry.ccd import swept_contact, swept_discs_near
+from ..geometry.geos_distance import polygon_distance
 from ..geometry.polygon import to_world
 from ..geometry.sensing import sensed_robots
 
@@ -264,7 +263,7 @@ class BrakeGuard(TensorDictModuleBase):
                 what is sensed now, are advanced K steps (keep going: K + 1 steps held).
         """
 
-        # The geometry needs no gradient and runs on the CPU (shapely); a kept command keeps its
+        # The geometry needs no gradient and runs on the CPU (GEOS); a kept command keeps its
         # own (the MPC's) graph and device.
         state = tensordict.get(K.STATE).detach().cpu().to(torch.float64)
         if state.dim() != 3 or state.shape[-1] != 3:
@@ -412,8 +411,7 @@ class BrakeGuard(TensorDictModuleBase):
         # The margin at the control instants (each step's end) ...
         wa = to_world(ba, a1).numpy()
         wb = to_world(bb, c1).numpy()
-        dist = torch.as_tensor(shapely.distance(shapely.polygons(np.ascontiguousarray(wa)),
-                                                shapely.polygons(np.ascontiguousarray(wb))))
+        dist = torch.as_tensor(polygon_distance(wa, wb))  # GEOS's, compiled
         bad = dist <= torch.cat(thr)
         # ... and no contact in between (the entries that keep the margin at the end).
         rest = (~bad).nonzero()[:, 0]

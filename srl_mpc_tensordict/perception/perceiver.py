@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 from .. import keys as K
 from ..config import Formulation, ParamSpace, RobotLimits
 from ..dynamics import unicycle_rollout, wrap_angle
-from ..geometry.gsf import GSF, compute_gsf, polygons_from_vertices
+from ..geometry.gsf import GSF, compute_gsf
 from ..geometry.polygon import to_world
 from ..geometry.sensing import sensed_robots
 from ..guidance import ParkedDetour
@@ -328,16 +328,10 @@ class Perceiver:
         call's features."""
         f = self.options
         active = ~sc.stopped
-        robot_geoms = None
-        if worlds is not None and f.gsf_backend == "shapely":
-            robot_geoms = np.empty(robot_world.shape[:3], dtype=object)
-            robot_geoms[worlds.numpy(), :, 1:] = polygons_from_vertices(  # step 0 is unread
-                robot_world[worlds][:, :, 1:].numpy())
         gsf = compute_gsf(robot_world, sc.footprint, nominal_states,
                           sc.obstacles if sc.n_obstacles else None,
                           active if worlds is None else active & worlds[:, None],
                           n_neighbors=f.n_neighbors, signed_overlap=f.signed_overlap,
-                          robot_geoms=robot_geoms, obstacle_geoms=sc.obstacle_geoms,
                           visible=self.visible(sc.n_obstacles), backend=f.gsf_backend)
         if worlds is not None:
             last, w = self.last_gsf, worlds
