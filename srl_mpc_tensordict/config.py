@@ -140,6 +140,11 @@ class Formulation:
             from its last applied velocity: ``"keep"`` (hold it), ``"speed"`` (hold it or speed
             up by dv_max) or ``"increments"`` (any corner of its increment box); braking now is
             always included.
+        guard_neighbor_parks: the guard also assumes that any sensed neighbour may park where
+            it stands now. The env parks a robot the step it reaches its goal, and stops it dead
+            (no braking), and a neighbour's goal is not sensed, so a robot that follows
+            another closely may not be able to brake in time (``docs/dense_crowds.md``).
+            False: neighbours only go on or brake.
         guard_noise_k: against other robots the guard keeps guard_margin_m + k·σ̂, σ̂ the
             position noise each robot estimates online from what it senses (a sensed robot's
             position against the step its sensed velocity predicts; ``BrakeGuard.noise_sigma``;
@@ -206,6 +211,7 @@ class Formulation:
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
+    guard_neighbor_parks: bool = _option(False, ("guard",))
     latency_max_steps: int = _option(LATENCY_MAX_STEPS, ("guard",))
     guard_noise_k: float = _option(0.0, ("guard",))
     guard_noise_filter: float = _option(1.0, ("guard",))

@@ -462,3 +462,48 @@ def test_pair_filter_keeps_every_pair_the_per_step_broad_phase_finds():
         assert not (needed & ~within).any()
         kept, dropped = kept + int(needed.sum()), dropped + int((~within).sum())
     assert kept > 0 and dropped > 0
+
+
+def test_neighbor_parks_brakes_a_follower_that_could_not_stop_behind_a_parking_leader():
+    """The env stops an arriving robot dead. Robot 0 follows robot 1 at 1 m/s, 0.25 m behind:
+    against a leader that brakes, going on is safe and the default guard keeps the command; if
+    the leader parks where it stands, going on and then braking runs into it (shapely), and only
+    braking now stops in time. With ``neighbor_parks`` the guard brakes now."""
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.65, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[1.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+    goal = torch.tensor([[[9.0, 0.0], [9.0, 0.0]]], dtype=torch.float64)
+    cmd = torch.tensor([[[1.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+    kept = BrakeGuard(LIM, margin_m=0.005)(_td(state, vel, foot, goal, cmd.clone()))
+    assert not kept.get(GUARD)[0, 0, 0]
+    parks = BrakeGuard(LIM, margin_m=0.005, neighbor_parks=True)(_td(state, vel, foot, goal, cmd.clone()))
+    assert parks.get(GUARD)[0, 0, 0]
+    assert torch.allclose(parks.get(K.ACTION)[0, 0], torch.tensor([0.8, 0.0], dtype=torch.float64))
+    # The oracle: robot 0's two futures against robot 1 standing where it is.
+    leader = shapely.polygons(to_world(foot[0, 1], state[0, 1]).numpy())
+
+    def closest(first):
+        s, u, d = state[0, 0], torch.tensor([first, 0.0], dtype=torch.float64), []
+        while u[0] > 0:
+            s = unicycle_step(s, u, LIM.dt_s)
+            d.append(shapely.distance(shapely.polygons(to_world(foot[0, 0], s).numpy()), leader))
+            u = torch.stack([(u[0] - LIM.dv_max_mps).clamp_min(0.0), u[1]])
+        return min(d)
+
+    assert closest(1.0) == 0.0 and closest(0.8) > 0.005
+    # Parking is one more hypothesis: a robot far from everyone is left alone.
+    far = state.clone()
+    far[0, 1, 0] = 5.0
+    td = BrakeGuard(LIM, neighbor_parks=True)(_td(far, vel, foot, goal, cmd.clone()))
+    assert not td.get(GUARD).any() and torch.equal(td.get(K.ACTION), cmd)
+
+
+def test_neighbor_parks_is_a_formulation_option_off_by_default():
+    assert Formulation().guard_neighbor_parks is False
+    assert Formulation.literal().guard_neighbor_parks is False
+    ctrl = make_controller("manual_mpc", guard_neighbor_parks=True)
+    (guard,) = [m for m in _flat(ctrl) if isinstance(m, BrakeGuard)]
+    assert guard.neighbor_parks
+    (default,) = [m for m in _flat(make_controller("manual_mpc")) if isinstance(m, BrakeGuard)]
+    assert not default.neighbor_parks

@@ -15,13 +15,15 @@ instants, and never touches one in between (the continuous check of ``geometry/c
 - neighbour j "goes on": it applies a control near its last applied velocity for one step and
   then brakes (``neighbor_model``: any corner of its increment box by default; its last
   velocity alone with ``"keep"``);
-- neighbour j "brakes now".
+- neighbour j "brakes now";
+- with ``neighbor_parks`` (``Formulation.guard_neighbor_parks``), neighbour j "parks": it stays
+  where it stands (the env stops a robot dead the step it reaches its goal).
 
 Robot i keeps its command iff A_i clears every neighbour hypothesis and every obstacle part at
 every step k = 1..L (L = steps to stand still from the fastest control; stopped robots and
 obstacles are a fixed footprint). Otherwise it brakes (B_i). Robot i stops at its own goal
-region on the way (the env parks it); a neighbour's goal is not sensed, so it is never assumed to
-park.
+region on the way (the env parks it); a neighbour's goal is not sensed, so without
+``neighbor_parks`` it is never assumed to park.
 
 What this guarantees: with the shared-command guard this replaces (every robot read the others'
 commands of the same step), A_i vs A_j was checked and an induction gave no contact at all. A
@@ -92,6 +94,8 @@ class BrakeGuard(TensorDictModuleBase):
             velocity (v, ω): ``"keep"`` (holds it), ``"speed"`` (holds it or speeds up by
             dv_max along its heading) or ``"increments"`` (any corner of its increment box,
             v ± dv_max × ω ± dω_max, and the centre); braking now is always one of them.
+        neighbor_parks: also the hypothesis that a neighbour parks where it stands (the env
+            stops a robot dead at its goal, and a neighbour's goal is not sensed).
         noise_k: against robots, keep ``margin_m + noise_k · σ̂`` at the instants, σ̂ the
             position noise each robot estimates online from what it senses (``noise_sigma``;
             0 = off, exact sensing assumed).
@@ -108,13 +112,14 @@ class BrakeGuard(TensorDictModuleBase):
         return [cls(limits, margin_m=formulation.guard_margin_m, goal_tolerance_m=goal_tolerance_m,
                     sensing_range_m=formulation.sensing_range_m,
                     neighbor_model=formulation.guard_neighbor_model,
+                    neighbor_parks=formulation.guard_neighbor_parks,
                     noise_k=formulation.guard_noise_k,
                     noise_filter=formulation.guard_noise_filter)]
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
                  tol_m: float = 1e-3, neighbor_model: str = "increments", noise_k: float = 0.0,
-                 noise_filter: float = 1.0):
+                 noise_filter: float = 1.0, neighbor_parks: bool = False):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
@@ -135,6 +140,7 @@ class BrakeGuard(TensorDictModuleBase):
             raise ValueError(f"BrakeGuard: neighbor_model={neighbor_model!r} is not allowed; "
                              f"allowed: {NEIGHBOR_MODELS}")
         self.neighbor_model = neighbor_model
+        self.neighbor_parks = bool(neighbor_parks)
         lim = self.limits
         # Steps that can move: the command, then braking until (0, 0); from the fastest control
         # the last moving step is the one before v reaches 0 (8 steps with the default limits).
@@ -295,9 +301,11 @@ class BrakeGuard(TensorDictModuleBase):
         # The neighbours' hypotheses from what is sensed now: hold a control near the last
         # velocity for lead + 1 steps and then brake, or brake now; all from time K on.
         # All H hypotheses in one rollout: controls (S, H, B, N, 2) → states (H, B, N, S+1, 3).
-        plans = torch.cat([self._braking(torch.stack(self._neighbor_controls(vel)), self.n_steps,
-                                         hold=lead),
-                           self._braking(brake_step(vel, lim), lead + self.n_steps)[:, None]], 1)
+        plans = [self._braking(torch.stack(self._neighbor_controls(vel)), self.n_steps, hold=lead),
+                 self._braking(brake_step(vel, lim), lead + self.n_steps)[:, None]]
+        if self.neighbor_parks:  # parks where it stands: the env stops an arriving robot dead
+            plans.append(torch.zeros(lead + self.n_steps, 1, *vel.shape, dtype=vel.dtype))
+        plans = torch.cat(plans, 1)
         h = plans.shape[1]
         hyps = self._rollout(state.expand(h, -1, -1, -1), plans, None,
                              stopped.expand(h, -1, -1))[..., lead:lead + self.n_steps + 1, :]
