@@ -143,7 +143,8 @@ class Formulation:
         guard_neighbor_parks: the guard also assumes that any sensed neighbour may park where
             it stands now. The env parks a robot the step it reaches its goal, and stops it dead
             (no braking), and a neighbour's goal is not sensed, so a robot that follows
-            another closely may not be able to brake in time (``docs/dense_crowds.md``).
+            another closely may not be able to brake in time (``docs/dense_crowds.md``: it
+            removes those collisions and costs about two points of success on the test family).
             False: neighbours only go on or brake.
         guard_noise_k: against other robots the guard keeps guard_margin_m + k·σ̂, σ̂ the
             position noise each robot estimates online from what it senses (a sensed robot's
