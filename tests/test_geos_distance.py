@@ -157,3 +157,17 @@ def test_nearest_and_contact_compiled_equals_shapely_objects():
         got = nearest_and_contact(allv, None, 10, r, n_vertices=counts)
         assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1])
     assert ref[1].any() and not ref[1].all()
+
+
+@pytest.mark.slow
+def test_a_million_pairs_bit_for_bit_including_hairline_contacts():
+    """3–12-vertex footprints far from the origin and in hairline contact (moved onto each other
+    along GEOS's shortest line, ± up to 1e-9 m): every distance and vector is GEOS's."""
+    rng = np.random.default_rng(12345)
+    feet = pad_polygons([random_polygon(rng, (3, 12), (0.05, 0.8)) for _ in range(2000)])
+    for lo in (0.0, 100.0):
+        a, b = _placed(rng, feet, 250_000, 1.2) + lo, _placed(rng, feet, 250_000, 1.2) + lo
+        _assert_geos(a, b)
+        _, v = _geos(a, b)
+        hair = rng.choice([-1e-9, -1e-13, 0.0, 1e-13, 1e-9], len(a))[:, None]
+        _assert_geos(a, b + (v * (1 + hair))[:, None])
