@@ -159,7 +159,7 @@ def test_obstacles_are_neighbours_with_index_after_robots():
 
 
 def test_polygons_from_vertices_are_shapelys_bit_for_bit():
-    """The ragged-array construction gives shapely.polygons' geometries: the same closed rings,
+    """polygons_from_vertices gives shapely.polygons' geometries: the same closed rings,
     coordinate for coordinate, and so the same GEOS distances (padded footprints included)."""
     rng = np.random.default_rng(7)
     feet = pad_polygons([random_polygon(rng) for _ in range(24)])  # (24, V, 2), padded

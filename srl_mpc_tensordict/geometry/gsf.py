@@ -5,9 +5,10 @@ Objects of one world are indexed robots first (``0..N-1``) then static obstacle 
 vertex tensors through ``geos_distance`` (GEOS's algorithm compiled, bit for bit, no shapely
 objects), or from shapely itself (``shapely.distance`` / ``shapely.shortest_line``) where the
 caller passes shapely polygons. ``backend="torch"`` computes the same quantities up to rounding
-from the padded vertex tensors (:func:`convex_shortest_diff`). Either way torch prunes pairs that cannot be among the K closest, using
-bounding discs about each polygon's vertex centroid (inside a convex polygon, so the centroid
-distance is an upper bound and centroid distance minus both radii a lower bound).
+from the padded vertex tensors (:func:`convex_shortest_diff`). Either way torch prunes pairs that
+cannot be among the K closest, using bounding discs about each polygon's vertex centroid (inside
+a convex polygon, so the centroid distance is an upper bound and centroid distance minus both
+radii a lower bound).
 """
 
 from __future__ import annotations
@@ -42,19 +43,9 @@ class GSF:
 
 
 def polygons_from_vertices(world_vertices: np.ndarray) -> np.ndarray:
-    """Shapely polygons from ``(..., V, 2)`` world vertices; returns an object array of shape (...).
-
-    The same polygons as ``shapely.polygons(world_vertices)`` (each ring closed by repeating its
-    first vertex, coordinates bit for bit), built from one ragged coordinate array: about twice
-    as fast for the thousands of footprints the GSFs need per step."""
-    lead, (v, dim) = world_vertices.shape[:-2], world_vertices.shape[-2:]
-    flat = np.asarray(world_vertices, dtype=np.float64).reshape(-1, v, dim)
-    p = flat.shape[0]
-    if p == 0 or v == 0 or dim != 2:  # shapely's own checks and messages
-        return shapely.polygons(np.ascontiguousarray(flat)).reshape(lead)
-    rings = np.concatenate([flat, flat[:, :1]], 1).reshape(-1, 2)
-    offsets = (np.arange(p + 1, dtype=np.int64) * (v + 1), np.arange(p + 1, dtype=np.int64))
-    return shapely.from_ragged_array(shapely.GeometryType.POLYGON, rings, offsets).reshape(lead)
+    """Shapely polygons from ``(..., V, 2)`` world vertices; returns an object array of shape (...)."""
+    flat = np.ascontiguousarray(world_vertices.reshape(-1, *world_vertices.shape[-2:]))
+    return shapely.polygons(flat).reshape(world_vertices.shape[:-2])
 
 
 def _check_backend(backend: str) -> None:
@@ -275,24 +266,19 @@ def _shortest_lines(geoms, bi, ii, jj, o: int, dtype, backend: str = "shapely",
     lo, hi = torch.minimum(ii, jj), torch.maximum(ii, jj)
     codes, inverse = torch.unique((bi * o + lo) * o + hi, return_inverse=True)
     sign = torch.where(ii == lo, 1.0, -1.0).to(dtype)[:, None, None]
-    if backend == "torch":
+    if geoms is None:  # on the vertices: torch, or GEOS compiled
         horizon, v = world.shape[2] - 1, world.shape[-2]
         ub, ua, uc = codes // (o * o), (codes // o) % o, codes % o
         ks = torch.arange(1, horizon + 1, device=world.device)
         ego = world[ub[:, None], ua[:, None], ks[None, :]].reshape(-1, v, 2)  # (U·T, V, 2)
         nbr = world[ub[:, None], uc[:, None], ks[None, :]].reshape(-1, v, 2)
-        diff = convex_shortest_diff(ego, nbr)[0].to(dtype).view(len(codes), horizon, 2)
-        return diff[inverse] * sign
-    if geoms is None:  # GEOS compiled, on the vertices
-        horizon, v = world.shape[2] - 1, world.shape[-2]
-        ub, ua, uc = codes // (o * o), (codes // o) % o, codes % o
-        ks = torch.arange(1, horizon + 1)
-        ego = world[ub[:, None], ua[:, None], ks[None, :]].reshape(-1, v, 2).numpy()
-        nbr = world[ub[:, None], uc[:, None], ks[None, :]].reshape(-1, v, 2).numpy()
-        counts = (None, None) if n_vertices is None else (
-            np.repeat(n_vertices[ua.numpy()], horizon), np.repeat(n_vertices[uc.numpy()], horizon))
-        diff = torch.as_tensor(polygon_shortest_diff(ego, nbr, *counts)[0], dtype=dtype)
-        return diff.view(len(codes), horizon, 2)[inverse] * sign
+        if backend == "torch":
+            diff = convex_shortest_diff(ego, nbr)[0]
+        else:
+            counts = (None, None) if n_vertices is None else (
+                np.repeat(n_vertices[ua.numpy()], horizon), np.repeat(n_vertices[uc.numpy()], horizon))
+            diff = torch.as_tensor(polygon_shortest_diff(ego.numpy(), nbr.numpy(), *counts)[0])
+        return diff.to(dtype).view(len(codes), horizon, 2)[inverse] * sign
     horizon = geoms.shape[2] - 1
     ub = (codes // (o * o)).numpy()
     ua = ((codes // o) % o).numpy()
@@ -371,7 +357,7 @@ def compute_gsf(
             with ``robot_geoms``; built there if None).
         visible: optional ``(B, N, N + M)`` bool, the objects each robot senses (the others are
             never its neighbours; ``geometry/sensing.py``). Default: all.
-        backend: ``"shapely"`` (GEOS on shapely polygons) or ``"torch"``
+        backend: ``"shapely"`` (GEOS's answers) or ``"torch"``
             (:func:`convex_shortest_diff` on the padded vertex tensors; no shapely polygons are
             built). Both give the same neighbours and features up to rounding (d̄ to ~1e-14 m),
             except the order of exact ties and pairs touching to within rounding.
