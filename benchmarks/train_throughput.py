@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Training throughput (robot-frames/s) and where the time goes: MPC solve, policy network, env
 (GSFs, nominal, reference, dynamics), PPO update; in-process ``Collector`` vs a 2-process
-``MultiSyncCollector`` vs Ray (``--modes ray``: TorchRL's ``RayCollector``, the ``[ray]`` extra).
+``MultiSyncCollector`` vs Ray (``--modes ray``: TorchRL's ``RayCollector``, the ``[ray]`` extra)
+vs ``MultiAsyncCollector`` (``--modes multiasync``: the workers collect during the update).
 
     python benchmarks/train_throughput.py --batches 30 --num-envs 8
 
@@ -71,7 +72,7 @@ def run(mode: str, args) -> dict:
         snap = dict(bucket)
         t0 = time.perf_counter()
         module.ppo_update(batch)
-        if mode in ("multisync", "ray"):
+        if mode != "sync":  # worker processes or Ray actors
             col.update_policy_weights_()
         t_ppo = time.perf_counter() - t0
         frames = batch.get(("agents", "active")).numel()
@@ -84,7 +85,10 @@ def run(mode: str, args) -> dict:
     rows = rows[args.warmup:]
     med = lambda k: statistics.median(r.get(k, float("nan")) for r in rows)
     total = med("collect") + med("ppo")
+    # The median of per-batch rates, and all frames over all time: with multiasync a batch can
+    # be waiting already when the update ends, so only the second is a fair comparison there.
     out = {"mode": mode, "fps": statistics.median(r["frames"] / (r["collect"] + r["ppo"]) for r in rows),
+           "fps_all": sum(r["frames"] for r in rows) / sum(r["collect"] + r["ppo"] for r in rows),
            "collect_s": med("collect"), "ppo_s": med("ppo"), "frames": rows[0]["frames"], "total": total}
     if mode == "sync":
         out["mpc_s"], out["net_s"] = med("MPC solve"), med("policy net")
@@ -124,15 +128,17 @@ def main(argv=None):
           f"{' without ' + ' and '.join(off) if off else ''}"
           f"{', detour_keep_path on' if args.detour_keep_path else ''}"
           f"{f', gsf_backend {args.gsf_backend}' if args.gsf_backend else ''}\n")
-    print("| collector | robot-frames/batch | frames/s | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| collector | robot-frames/batch | frames/s | frames/s (all) | collect s | PPO s | MPC solve s | guard s | policy net s | env (GSF+step) s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         extra = (f"{r['mpc_s']:.3f} | {r['guard_s']:.3f} | {r['net_s']:.3f} | {r['env_s']:.3f}"
                  if "mpc_s" in r else "— | — | — | —")
-        print(f"| {r['mode']} | {r['frames']} | {r['fps']:.0f} | {r['collect_s']:.3f} | "
+        print(f"| {r['mode']} | {r['frames']} | {r['fps']:.0f} | {r['fps_all']:.0f} | {r['collect_s']:.3f} | "
               f"{r['ppo_s']:.3f} | {extra} |")
-    by = {r["mode"]: r["fps"] for r in results}
-    for a, b in (("multisync", "sync"), ("ray", "multisync"), ("ray", "sync")):
+    by = {r["mode"]: r["fps_all"] for r in results}
+    print("\n(ratios of frames/s (all))")
+    for a, b in (("multisync", "sync"), ("ray", "multisync"), ("ray", "sync"),
+                 ("multiasync", "multisync")):
         if a in by and b in by:
             print(f"\n{a} / {b} throughput ratio: {by[a] / by[b]:.2f}")
 

@@ -163,7 +163,8 @@ def main(argv=None):
     # Lightning's own SIGTERM handler would raise SIGTERMException at the end of the batch
     # instead, skipping all of that; Lightning has no public switch for it, hence the override.
     trainer._signal_connector.register_signal_handlers = lambda: None
-    workers = f" × {cfg.workers} workers" if cfg.collector in ("multisync", "ray") else ""
+    workers = (f", from one of {cfg.workers} workers" if cfg.collector == "multiasync"
+               else f" × {cfg.workers} workers" if cfg.remote_workers else "")
     if cfg.mix.strip():
         stages = ", ".join(f"{k} batches of {name} N = {n} ({cfg.num_envs} worlds × "
                            f"{cfg.steps_for(n)} steps{workers})" for name, n, k in cfg.stages())

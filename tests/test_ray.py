@@ -24,7 +24,7 @@ def test_ray_collector_is_a_named_option_with_a_clear_error_without_ray(monkeypa
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(ImportError, match=r"pip install -e '\.\[ray\]'"):
         PPOModule(TrainConfig(**TINY)).make_collector()
-    with pytest.raises(ValueError, match="allowed: 'sync', 'multisync', 'ray'"):
+    with pytest.raises(ValueError, match="allowed: 'sync', 'multisync', 'ray', 'multiasync'"):
         TrainConfig(collector="rai")
 
 

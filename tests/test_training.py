@@ -197,16 +197,18 @@ def _wait_for_checkpoint(proc, ckpts: Path, seconds: float = 240) -> None:
     raise AssertionError(f"no checkpoint written within {seconds} s")
 
 
-# About 40 s on 2 cores: a real multisync run stopped as `timeout` stops it (SIGTERM to the whole
-# process group, workers included), then resumed.
+# About 40 s each on 2 cores: a real run of each multi-process collector stopped as `timeout`
+# stops it (SIGTERM to the whole process group, workers included), then resumed.
+@pytest.mark.parametrize("collector", ["multisync", "multiasync"])
 @pytest.mark.parametrize("sig", [signal.SIGTERM])
 def test_sigterm_stops_cleanly_marks_the_run_killed_and_resumes_without_duplicate_steps(
-        tmp_path, sig):
-    proc, uri = _train(tmp_path, "--frames", "48000", start_new_session=True)
+        tmp_path, sig, collector):
+    proc, uri = _train(tmp_path, "--frames", "48000", "--collector", collector,
+                       start_new_session=True)
     ckpts = tmp_path / "out" / "checkpoints"
     _wait_for_checkpoint(proc, ckpts)
     children = _children(proc.pid)
-    assert len(children) >= 2, f"expected multisync worker processes, found {children}"
+    assert len(children) >= 2, f"expected {collector} worker processes, found {children}"
     os.killpg(proc.pid, sig)  # as `timeout` and Ctrl-C do: the trainer and its workers
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out
@@ -231,7 +233,8 @@ def test_sigterm_stops_cleanly_marks_the_run_killed_and_resumes_without_duplicat
     history = client.get_metric_history(run.info.run_id, "train/frames")
     assert max(m.step for m in history) == stopped_batches  # the checkpoint has every batch
 
-    proc, _ = _train(tmp_path, "--resume", "--frames", str(state["frames_done"] + 400))
+    proc, _ = _train(tmp_path, "--resume", "--frames", str(state["frames_done"] + 400),
+                     "--collector", collector)
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out
     run = client.get_run(run.info.run_id)

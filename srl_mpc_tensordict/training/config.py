@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import types
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -19,6 +20,8 @@ from ..seeds import HELD_OUT, PAPER_SEED, TEST_SEED, VALIDATION_SEEDS
 # The scenarios a ``mix`` stage may name: every generated one of ``envs.scenarios.SCENARIOS``
 # (not "custom", which takes the robots from a file). Spelled out so that reading a config does
 # not import the env (torch, torchrl); a test keeps the two lists equal.
+# The training collectors (``TrainConfig.collector``).
+COLLECTORS = ("sync", "multisync", "ray", "multiasync")
 TRAIN_SCENARIOS = ("random_polygon", "cross", "nonconvex", "circular", "traffic")
 
 
@@ -74,7 +77,13 @@ class TrainConfig:
             ``num_envs`` worlds each, one thread each; 1.6–1.7× the robot-frames/s of one process
             on 2 cores), ``"sync"`` (one process, ``torchrl.collectors.Collector``) or ``"ray"``
             (TorchRL's ``RayCollector``: ``workers`` Ray actors of one CPU each, each a
-            ``Collector`` of ``num_envs`` worlds; ``pip install -e ".[ray]"``).
+            ``Collector`` of ``num_envs`` worlds; ``pip install -e ".[ray]"``), or
+            ``"multiasync"`` (TorchRL's ``MultiAsyncCollector``: ``workers`` processes that keep
+            collecting while the PPO update runs; each batch is one worker's ``num_envs`` worlds.
+            The trainer's parameters are in shared memory, so a batch may hold steps from before
+            and during an update; PPO's ratio to the stored log-probabilities accounts for it).
+            multiasync changes what training sees, so it is an option, not the default; see
+            ``docs/decisions.md``.
         ray_address: the Ray cluster to join (``ray start --head`` prints it; ``"auto"`` = the
             one this machine belongs to); None = start a local Ray with this machine's cores.
         formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend
@@ -100,7 +109,9 @@ class TrainConfig:
         threads: torch threads of the main process (1: on 2 shared cores, intra-op threads of
             the tiny networks and the env ops cost more in contention than they gain).
         ppo_threads: torch threads during the PPO update only (2: nothing else runs then, the
-            multisync workers wait for the next batch; 1.5× faster PPO on the 2 cores).
+            multisync workers wait for the next batch; 1.5× faster PPO on the 2 cores). With
+            ``multiasync`` the workers keep running, so the update takes at most the cores they
+            leave (``os.cpu_count() - workers``, at least 1).
         lambda0_w_p, lambda0_w_u, lambda0_d_safe: initial λ of every robot (paper: 1.0, 1.0,
             0.2 m; manual_mpc's 0.01, 10.0, 0.2 m makes the untrained policy equal manual_mpc).
             Stored in the exported policy, so evaluation starts robots from the same λ.
@@ -196,9 +207,9 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 1")
-        if self.collector not in ("sync", "multisync", "ray"):
+        if self.collector not in COLLECTORS:
             raise ValueError(f"TrainConfig: collector={self.collector!r} is not allowed; "
-                             "allowed: 'sync', 'multisync', 'ray'")
+                             f"allowed: {', '.join(map(repr, COLLECTORS))}")
         for name in ("gamma", "gae_lambda"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be in (0, 1]")
@@ -303,8 +314,23 @@ class TrainConfig:
                             world_stall=self.reward_world_stall)
 
     @property
+    def remote_workers(self) -> bool:
+        """Whether the collector runs its envs in worker processes (or Ray actors) that must be
+        sent the policy's new weights after every update: every collector but ``sync``."""
+        return self.collector != "sync"
+
+    @property
+    def ppo_threads_used(self) -> int:
+        """The torch threads of the PPO update: ``ppo_threads``, with ``multiasync`` at most the
+        cores its collecting workers leave (at least 1)."""
+        if self.collector != "multiasync":
+            return self.ppo_threads
+        return max(1, min(self.ppo_threads, (os.cpu_count() or 1) - self.workers))
+
+    @property
     def collector_processes(self) -> int:
-        """Processes that collect a batch: ``workers`` for ``multisync`` and ``ray``, else 1."""
+        """Processes that collect a batch: ``workers`` for ``multisync`` and ``ray``, else 1
+        (``multiasync``'s ``workers`` processes each collect whole batches)."""
         return self.workers if self.collector in ("multisync", "ray") else 1
 
     def steps_for(self, n_robots: int) -> int:

@@ -358,7 +358,7 @@ class PPOModule(pl.LightningModule):
     def make_collector(self, rebuild: int = 0):
         """The training collector; ``rebuild`` > 0 gives a replacement for a stalled one (its
         own env seeds)."""
-        from torchrl.collectors import Collector, MultiSyncCollector
+        from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
         cfg = self.cfg
         # The curriculum stage of the next batch (``cfg.mix``); each turn has its own worlds.
@@ -372,14 +372,18 @@ class PPOModule(pl.LightningModule):
         make = [functools.partial(make_train_env, cfg, self.formulation, seed + 104729 * w,
                                   scenario, n)
                 for w in range(cfg.workers)]
+        # A worker that fails to take new weights is reported (and the collector replaced), not
+        # waited for forever (``training/weight_sync.py``).
+        scheme = ReportingWeightSyncScheme(ack_timeout_s=30.0)
+        if cfg.collector == "multiasync":
+            # Each worker collects whole batches (frames_per_batch of its own, steps from
+            # ``cfg.steps_for`` with one process) and goes on collecting during the update.
+            return MultiAsyncCollector(make, self.policy.pipeline, num_threads=1,
+                                       weight_sync_schemes={"policy": scheme}, **kw)
         # Each worker collects frames_per_batch / workers; one thread per worker on 2 cores.
         kw["frames_per_batch"] = steps * cfg.num_envs * cfg.workers
         if cfg.collector == "ray":
             return make_ray_collector(make, self.policy.pipeline, cfg, **kw)
-
-        # A worker that fails to take new weights is reported (and the collector replaced), not
-        # waited for forever (``training/weight_sync.py``).
-        scheme = ReportingWeightSyncScheme(ack_timeout_s=30.0)
         return MultiSyncCollector(make, self.policy.pipeline, num_threads=1,
                                   weight_sync_schemes={"policy": scheme}, **kw)
 
@@ -423,9 +427,10 @@ class PPOModule(pl.LightningModule):
     def ppo_update(self, batch: TensorDictBase) -> dict:
         """GAE + masked, per-slot-normalised advantages + ClipPPOLoss epochs; returns metrics.
 
-        Runs with ``cfg.ppo_threads`` torch threads (collection is idle meanwhile)."""
+        Runs with ``cfg.ppo_threads_used`` torch threads (collection is idle meanwhile, except
+        with ``multiasync``)."""
         threads = torch.get_num_threads()
-        torch.set_num_threads(self.cfg.ppo_threads)
+        torch.set_num_threads(self.cfg.ppo_threads_used)
         try:
             return self._ppo_update(batch)
         finally:
@@ -493,7 +498,7 @@ class PPOModule(pl.LightningModule):
         t0 = time.perf_counter()
         losses = self.ppo_update(batch)
         t_ppo = time.perf_counter() - t0
-        if cfg.collector in ("multisync", "ray"):
+        if cfg.remote_workers:
             self._dataset.update_weights()
         now = time.perf_counter()
         dt = now - self._t_last
