@@ -17,9 +17,9 @@ def test_batch_size_threads_and_batch_count_follow_one_worker_per_batch(monkeypa
     assert cfg.total_batches == 10
     assert cfg.remote_workers and not TrainConfig(collector="sync").remote_workers
     # The update shares the cores with the collecting workers: at most cores - workers threads.
-    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
     assert TrainConfig(**TINY, ppo_threads=2).ppo_threads_used == 1
-    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(8)))
     assert TrainConfig(**TINY, ppo_threads=4).ppo_threads_used == 4
     assert TrainConfig(**{**TINY, "collector": "multisync"}, ppo_threads=2).ppo_threads_used == 2
 

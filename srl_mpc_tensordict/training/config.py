@@ -82,8 +82,8 @@ class TrainConfig:
             collecting while the PPO update runs; each batch is one worker's ``num_envs`` worlds.
             The trainer's parameters are in shared memory, so a batch may hold steps from before
             and during an update; PPO's ratio to the stored log-probabilities accounts for it).
-            multiasync changes what training sees, so it is an option, not the default; see
-            ``docs/decisions.md``.
+            multiasync changes what training sees and is not repeatable bit for bit, so it is
+            an option, not the default; ``results/srl_mpc/README.md`` (Throughput) measures it.
         ray_address: the Ray cluster to join (``ray start --head`` prints it; ``"auto"`` = the
             one this machine belongs to); None = start a local Ray with this machine's cores.
         formulation: MPC formulation preset (``"default"`` / ``"literal"``); solver: MPC backend
@@ -111,7 +111,7 @@ class TrainConfig:
         ppo_threads: torch threads during the PPO update only (2: nothing else runs then, the
             multisync workers wait for the next batch; 1.5× faster PPO on the 2 cores). With
             ``multiasync`` the workers keep running, so the update takes at most the cores they
-            leave (``os.cpu_count() - workers``, at least 1).
+            leave (the cores this process may use, less ``workers``; at least 1).
         lambda0_w_p, lambda0_w_u, lambda0_d_safe: initial λ of every robot (paper: 1.0, 1.0,
             0.2 m; manual_mpc's 0.01, 10.0, 0.2 m makes the untrained policy equal manual_mpc).
             Stored in the exported policy, so evaluation starts robots from the same λ.
@@ -325,7 +325,9 @@ class TrainConfig:
         cores its collecting workers leave (at least 1)."""
         if self.collector != "multiasync":
             return self.ppo_threads
-        return max(1, min(self.ppo_threads, (os.cpu_count() or 1) - self.workers))
+        cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                 else os.cpu_count() or 1)
+        return max(1, min(self.ppo_threads, cores - self.workers))
 
     @property
     def collector_processes(self) -> int:
