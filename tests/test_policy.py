@@ -267,6 +267,7 @@ def test_checkpoint_roundtrip_and_errors(tmp_path):
 def test_train_config_cli_and_validation(tmp_path):
     p = build_parser()
     helptext = p.format_help()
+    assert "multiasync" in " ".join(helptext.split())  # the collector flag lists its choices
     for flag in ("--frames", "--frames-per-batch", "--minibatch", "--tracking-uri", "--collector",
                  "--val-seed", "--entropy-coeff"):
         assert flag in helptext

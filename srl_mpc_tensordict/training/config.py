@@ -466,6 +466,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         if "bool" in str(f.type):
             kind = _parse_bool
         help_ = f"default: {default!r}"
+        if f.name == "collector":
+            help_ += f"; one of {', '.join(COLLECTORS)}"
         p.add_argument(_flag(f.name), dest=f.name, type=kind, default=None, help=help_)
     return p
 
