@@ -48,6 +48,8 @@ class RobotLimits:
 # The sensing range of every robot (SPEC §9): chosen on the validation families
 # (docs/reproduction.md, "Decentralised information").
 SENSING_RANGE_M = 3.0
+# What the guard commands when the MPC's command fails its check (Formulation.guard_fallback).
+GUARD_FALLBACKS = ("brake", "search")
 # The largest actuation latency a robot estimates [steps] (modules/latency.py).
 LATENCY_MAX_STEPS = 3
 
@@ -146,6 +148,13 @@ class Formulation:
             another closely may not be able to brake in time (``docs/dense_crowds.md``: it
             removes those collisions and costs about two points of success on the test family).
             False: neighbours only go on or brake.
+        guard_fallback: what the guard commands when the MPC's command fails its check:
+            ``"brake"`` (brake at the increment limits) or ``"search"`` (the command closest to
+            the MPC's, in units of the increment limits, among the corners and edge midpoints of
+            the increment box round the last applied control (v ± dv_max, ω ± dω_max) and
+            (braking v, the MPC's ω), that passes the same check; brake where none does). A
+            robot stopped next to a parked one, facing it, can then turn or back away instead
+            of standing still while every forward command fails (``docs/dense_crowds.md``).
         guard_noise_k: against other robots the guard keeps guard_margin_m + k·σ̂, σ̂ the
             position noise each robot estimates online from what it senses (a sensed robot's
             position against the step its sensed velocity predicts; ``BrakeGuard.noise_sigma``;
@@ -213,6 +222,7 @@ class Formulation:
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
     guard_neighbor_parks: bool = _option(False, ("guard",))
+    guard_fallback: str = _option("brake", ("guard",))
     latency_max_steps: int = _option(LATENCY_MAX_STEPS, ("guard",))
     guard_noise_k: float = _option(0.0, ("guard",))
     guard_noise_filter: float = _option(1.0, ("guard",))
@@ -228,6 +238,7 @@ class Formulation:
         _choice("gsf_backend", self.gsf_backend, GSF_BACKENDS)
         _choice("penalty", self.penalty, ("hocbf", "distance", "none"))
         _choice("guard_neighbor_model", self.guard_neighbor_model, ("keep", "speed", "increments"))
+        _choice("guard_fallback", self.guard_fallback, GUARD_FALLBACKS)
         if self.horizon < 3:
             raise ValueError(f"Formulation: horizon={self.horizon} must be >= 3 (HOCBF needs k+2)")
         if not 1 <= self.hocbf_horizon <= self.horizon - 2:

@@ -507,3 +507,76 @@ def test_neighbor_parks_is_a_formulation_option_off_by_default():
     assert guard.neighbor_parks
     (default,) = [m for m in _flat(make_controller("manual_mpc")) if isinstance(m, BrakeGuard)]
     assert not default.neighbor_parks
+
+
+def _pressed():
+    """Robot 0 (0.4 m square) at rest, facing parked robot 1 with 3 mm between their faces:
+    any forward step, or a turn on the spot (a corner swings out), comes within 5 mm of it."""
+    sq = np.array([[0.2, -0.2], [0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]])
+    foot = torch.as_tensor(pad_polygons([sq, sq]))[None]
+    state = torch.tensor([[[0.0, 0.0, 0.0], [0.403, 0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.zeros(1, 2, 2, dtype=torch.float64)
+    goal = torch.tensor([[[5.0, 0.0], [0.403, 0.0]]], dtype=torch.float64)
+    cmd = torch.tensor([[[1.0, 0.5], [0.0, 0.0]]], dtype=torch.float64)
+    return state, vel, foot, goal, cmd, torch.tensor([[[False], [True]]])
+
+
+def _closest_go_then_brake(foot, state, first, other):
+    """Shapely's smallest distance from robot 0 to the footprint ``other`` over "apply ``first``
+    once, then brake at the increment limits" (the guard's A_i, rolled out here by hand)."""
+    s, u, d = state[0, 0], first.clone(), []
+    while u.abs().max() > 0:
+        s = unicycle_step(s, u, LIM.dt_s)
+        d.append(shapely.distance(shapely.polygons(to_world(foot[0, 0], s).numpy()), other))
+        u = torch.stack([u[0] - u[0].clamp(-LIM.dv_max_mps, LIM.dv_max_mps),
+                         u[1] - u[1].clamp(-LIM.dw_max_radps, LIM.dw_max_radps)])
+    return min(d)
+
+
+def test_search_fallback_backs_a_pressed_robot_away_where_braking_leaves_it_standing():
+    """Braking leaves a robot that stands 3 mm from a parked one standing, while the MPC asks
+    for forward motion every step: it never moves again. With ``fallback="search"`` the guard
+    applies the candidate nearest the MPC's command that passes its check; here only backing
+    away does. The oracle is shapely along the candidate's own "go once, then brake"."""
+    state, vel, foot, goal, cmd, stopped = _pressed()
+    brake = BrakeGuard(LIM, margin_m=0.005)(_td(state, vel, foot, goal, cmd.clone(), stopped))
+    assert brake.get(GUARD)[0, 0, 0]
+    assert torch.equal(brake.get(K.ACTION)[0, 0], torch.zeros(2, dtype=torch.float64))
+    guard = BrakeGuard(LIM, margin_m=0.005, fallback="search")
+    out = guard(_td(state, vel, foot, goal, cmd.clone(), stopped))
+    assert out.get(GUARD)[0, 0, 0]  # the MPC's command was replaced
+    chosen = out.get(K.ACTION)[0, 0]
+    assert chosen[0] < 0 and guard.searched == 1 and guard.found == 1
+    parked = shapely.polygons(to_world(foot[0, 1], state[0, 1]).numpy())
+    assert _closest_go_then_brake(foot, state, chosen, parked) > 0.005
+    # Every candidate that would have been nearer the MPC's command fails the same oracle.
+    for nearer in ([LIM.dv_max_mps, LIM.dw_max_radps], [LIM.dv_max_mps, 0.0],
+                   [0.0, LIM.dw_max_radps], [0.0, -LIM.dw_max_radps]):
+        u = torch.tensor(nearer, dtype=torch.float64)
+        assert _closest_go_then_brake(foot, state, u, parked) <= 0.005
+    # The chosen command passes the guard's own check: fed back in, it is kept as it is.
+    fed = cmd.clone()
+    fed[0, 0] = chosen
+    again = BrakeGuard(LIM, margin_m=0.005)(_td(state, vel, foot, goal, fed, stopped))
+    assert not again.get(GUARD)[0, 0, 0]
+
+
+def test_search_fallback_changes_nothing_where_the_command_passes():
+    """A robot far from everyone keeps its command bit for bit, and no search runs."""
+    state, vel, foot, goal, cmd, stopped = _pressed()
+    far = state.clone()
+    far[0, 1, 0] = 5.0
+    guard = BrakeGuard(LIM, fallback="search")
+    td = guard(_td(far, vel, foot, goal, cmd.clone(), stopped))
+    assert not td.get(GUARD).any() and torch.equal(td.get(K.ACTION), cmd) and guard.searched == 0
+
+
+def test_guard_fallback_is_a_formulation_option_braking_by_default():
+    assert Formulation().guard_fallback == "brake" and Formulation.literal().guard_fallback == "brake"
+    (guard,) = [m for m in _flat(make_controller("manual_mpc", guard_fallback="search"))
+                if isinstance(m, BrakeGuard)]
+    assert guard.fallback == "search"
+    with pytest.raises(ValueError, match="guard_fallback='turn' is not allowed"):
+        Formulation(guard_fallback="turn")
+    with pytest.raises(ValueError, match="fallback='turn' is not allowed"):
+        BrakeGuard(LIM, fallback="turn")

@@ -21,7 +21,11 @@ instants, and never touches one in between (the continuous check of ``geometry/c
 
 Robot i keeps its command iff A_i clears every neighbour hypothesis and every obstacle part at
 every step k = 1..L (L = steps to stand still from the fastest control; stopped robots and
-obstacles are a fixed footprint). Otherwise it brakes (B_i). Robot i stops at its own goal
+obstacles are a fixed footprint). Otherwise it brakes (B_i), or, with ``fallback="search"``
+(``Formulation.guard_fallback``), it applies the candidate command nearest the MPC's that
+passes the same check (the increment box round its last control: corners and edge midpoints,
+and braking v with the MPC's ω), braking only where none does. Each candidate is checked
+exactly as the MPC's command is, so the argument below covers it too. Robot i stops at its own goal
 region on the way (the env parks it); a neighbour's goal is not sensed, so without
 ``neighbor_parks`` it is never assumed to park.
 
@@ -49,7 +53,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .. import keys as K
-from ..config import RobotLimits
+from ..config import GUARD_FALLBACKS, RobotLimits
 from ..dynamics import (
     apply_command_limits,
     brake_controls,
@@ -100,6 +104,12 @@ class BrakeGuard(TensorDictModuleBase):
             position noise each robot estimates online from what it senses (``noise_sigma``;
             0 = off, exact sensing assumed).
         noise_filter: α in (0, 1] of the neighbour-position filter (:meth:`filtered`; 1 = off).
+        fallback: ``"brake"`` or ``"search"``, what replaces a command that fails the check
+            (see the module docstring; ``Formulation.guard_fallback``).
+
+    Attributes:
+        searched, found: robots whose command failed the check and were searched, and those for
+            which a candidate passed, since construction (``fallback="search"``; diagnostics).
     """
 
     @classmethod
@@ -114,12 +124,14 @@ class BrakeGuard(TensorDictModuleBase):
                     neighbor_model=formulation.guard_neighbor_model,
                     neighbor_parks=formulation.guard_neighbor_parks,
                     noise_k=formulation.guard_noise_k,
-                    noise_filter=formulation.guard_noise_filter)]
+                    noise_filter=formulation.guard_noise_filter,
+                    fallback=formulation.guard_fallback)]
 
     def __init__(self, limits: RobotLimits | None = None, margin_m: float = 0.02,
                  goal_tolerance_m: float = 0.3, sensing_range_m: float | None = None,
                  tol_m: float = 1e-3, neighbor_model: str = "increments", noise_k: float = 0.0,
-                 noise_filter: float = 1.0, neighbor_parks: bool = False):
+                 noise_filter: float = 1.0, neighbor_parks: bool = False,
+                 fallback: str = "brake"):
         super().__init__()
         self.in_keys = [K.STATE, K.VELOCITY, K.FOOTPRINT, K.GOAL, K.ACTION, K.ARRIVED, K.COLLIDED]
         self.out_keys = [K.ACTION, GUARD]
@@ -152,6 +164,11 @@ class BrakeGuard(TensorDictModuleBase):
         if not 0 < noise_filter <= 1:
             raise ValueError(f"BrakeGuard: noise_filter={noise_filter} must be in (0, 1] (1 = off)")
         self.noise_filter = float(noise_filter)
+        if fallback not in GUARD_FALLBACKS:
+            raise ValueError(f"BrakeGuard: fallback={fallback!r} is not allowed; allowed: "
+                             f"{GUARD_FALLBACKS}")
+        self.fallback = fallback
+        self.searched = self.found = 0
         self.reset()
 
     def reset(self):
@@ -318,13 +335,56 @@ class BrakeGuard(TensorDictModuleBase):
         unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen, margin)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
+        fallback = brake
+        if self.fallback == "search" and unsafe.any():
+            fallback = self._search(tensordict, foot, s_ego, u_ego, go, brake, goal, stopped,
+                                    hyps, unsafe, seen, margin)
         unsafe = unsafe.to(action.device)
-        out = torch.where(unsafe[..., None], brake.to(action), action)
+        out = torch.where(unsafe[..., None], fallback.to(action), action)
         tensordict.set(K.ACTION, out)
         tensordict.set(GUARD, unsafe[..., None])
         if unsafe.any() and K.PLAN_CONTROLS in tensordict.keys(True):
             self._write_brake_plan(tensordict, s_ego, u_ego, unsafe)
         return tensordict
+
+    def _search(self, td, foot, s_ego, u_ego, go, brake, goal, stopped, hyps, unsafe, seen,
+                margin) -> torch.Tensor:
+        """(B, N, 2): for each robot in ``unsafe`` the candidate command nearest ``go`` (in units
+        of dv_max, dω_max) whose "apply once, then brake" clears the same check, else ``brake``;
+        ``brake`` for the others. Candidates: v0 + {-dv, 0, dv} × ω0 + {-dω, 0, dω} less (v0, ω0)
+        itself, and (braking v, ``go``'s ω); clipped to the bounds, each distinct from ``brake``."""
+        lim = self.limits
+        v0, w0 = u_ego[..., 0], u_ego[..., 1]
+        cands = [torch.stack([brake[..., 0], go[..., 1]], -1)]
+        for a in (-lim.dv_max_mps, 0.0, lim.dv_max_mps):
+            for w in (-lim.dw_max_radps, 0.0, lim.dw_max_radps):
+                if a or w:
+                    cands.append(torch.stack([v0 + a, w0 + w], -1))
+        cands = torch.stack(cands)  # (C, B, N, 2)
+        cands = torch.stack([cands[..., 0].clamp(lim.v_min_mps, lim.v_max_mps),
+                             cands[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)], -1)
+        scale = torch.tensor([lim.dv_max_mps, lim.dw_max_radps], dtype=go.dtype)
+        cost = ((cands - go) / scale).abs().sum(-1)  # (C, B, N)
+        cost = torch.where(((cands - brake) / scale).abs().amax(-1) > 1e-9, cost,
+                           torch.full_like(cost, math.inf))  # braking is the last resort anyway
+        best = brake.clone()
+        order = cost.argsort(dim=0, stable=True)  # (C, B, N): each robot's candidates, cheapest first
+        todo, got = unsafe.clone(), torch.zeros_like(unsafe)
+        for rank in range(len(cands)):  # rank r: every robot's r-th cheapest candidate at once
+            idx = order[rank]  # (B, N)
+            c = cands.gather(0, idx[None, ..., None].expand(1, *idx.shape, 2))[0]
+            ok_cost = cost.gather(0, idx[None])[0]
+            todo = todo & torch.isfinite(ok_cost)
+            if not todo.any():
+                break
+            ego = self._rollout(s_ego, self._braking(c, self.n_steps), goal, stopped)
+            bad = self._unsafe(td, foot, ego, hyps, todo, seen, margin)
+            found = todo & ~bad
+            best = torch.where(found[..., None], c, best)
+            got, todo = got | found, todo & bad
+        self.searched += int(unsafe.sum())
+        self.found += int(got.sum())
+        return best
 
     def _write_brake_plan(self, td, state, vel, unsafe):
         plan_u = td.get(K.PLAN_CONTROLS)
