@@ -6,7 +6,8 @@
 
 Runs the evaluation protocol and prints one row per unfinished robot
 (``srl_mpc_tensordict.evaluation.diagnostics.unfinished_robots``: distance to its goal, λ, speed,
-distances to parked and unfinished robots, whether its goal is out of reach of a disc planner),
+distances to parked and unfinished robots, whether its goal is out of reach of a disc planner,
+the clearance at which a disc round it still has a way to its goal),
 then a summary. Use the validation families; a choice made on the test family does not count.
 """
 
@@ -64,7 +65,9 @@ def main(argv=None):
           f"{outcomes.count('success')}/{outcomes.count('collision')}/{outcomes.count('timeout')}; "
           f"{len(rows)} unfinished robots: {slow} at rest, "
           f"{sum(r['d_parked_m'] < 0.2 for r in rows)} within 0.2 m of a parked robot, "
-          f"{sum(r['goal_disc_blocked'] for r in rows)} with a goal a disc planner cannot reach; "
+          f"{sum(r['goal_disc_blocked'] for r in rows)} with a goal a disc planner cannot reach, "
+          f"{sum(r['disc_path_margin_m'] >= 0 for r in rows)} with a way to it for the disc round "
+          f"them ({sum(r['disc_path_margin_m'] >= 0.2 for r in rows)} with 0.2 m to spare); "
           f"median distance to goal {np.median([r['d_goal_m'] for r in rows] or [np.nan]):.2f} m")
     return rows
 

@@ -97,6 +97,27 @@ def test_unfinished_robots_reads_the_public_keys_against_shapely():
     assert r["parked_within_1m"] == 1
     # |goal − parked centre| = 0.1 < 2·0.1414 + 2·0.1 − 0.3: out of a disc planner's reach.
     assert r["goal_disc_blocked"] is True
+    # A disc of radius 0.1414 + m must stand 0.1414 + m clear of the box (x >= 5.2414 + m) and
+    # within 0.3 m of the goal (x < 5.4): m = 0.1 fits, 0.2 does not.
+    assert r["disc_path_margin_m"] == 0.1
+
+
+@pytest.mark.parametrize("gap, expected", [(0.55, 0.05), (0.75, 0.1), (0.3, float("nan"))])
+def test_disc_path_margin_finds_the_widest_disc_through_a_gap(gap, expected):
+    """A wall of parked squares across the whole grid with one gap of ``gap`` metres: a disc of
+    radius 0.2 + m passes iff 2 (0.2 + m) < gap (0.55: m = 0.05; 0.75: 0.1; 0.3: no margin)."""
+    import math
+
+    import shapely
+
+    from srl_mpc_tensordict.evaluation.diagnostics import disc_path_margin
+
+    lo, hi = 5.0 - gap / 2, 5.0 + gap / 2
+    wall = [shapely.box(4.8, -2.0, 5.2, lo), shapely.box(4.8, hi, 5.2, 12.0)]
+    got = disc_path_margin((0.5, 5.0), (9.0, 5.0), 0.2, wall)
+    assert (math.isnan(got) and math.isnan(expected)) or got == expected
+    # Without the wall every margin fits.
+    assert disc_path_margin((0.5, 5.0), (9.0, 5.0), 0.2, []) == 0.2
 
 
 def test_diagnose_job_runs_and_summarises(capsys, repo_root):

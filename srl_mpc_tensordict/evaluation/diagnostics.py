@@ -54,13 +54,49 @@ def episode_cause(base, w: int, outcome: str, swept_contacts: int, near_m: float
     return "stuck_in_open"
 
 
-__all__ = ["CAUSES", "episode_cause"]
+__all__ = ["CAUSES", "DISC_MARGINS_M", "disc_path_margin", "episode_cause", "unfinished_robots"]
 
 
 # Fields of :func:`unfinished_robots`, in print order.
 UNFINISHED_FIELDS = ("episode", "robot", "d_goal_m", "radius_m", "w_p", "w_u", "d_safe_m", "v_mps",
                      "w_radps", "d_parked_m", "d_unfinished_m", "goal_to_parked_m",
-                     "parked_within_1m", "goal_disc_blocked")
+                     "parked_within_1m", "goal_disc_blocked", "disc_path_margin_m")
+
+# Clearances [m] beyond a robot's circumscribed radius tried by :func:`disc_path_margin`.
+DISC_MARGINS_M = (0.0, 0.05, 0.1, 0.2)
+
+
+def disc_path_margin(start, goal, radius: float, static, margins=DISC_MARGINS_M,
+                     cell_m: float = 0.02, extent_m: tuple[float, float] = (-1.0, 11.0),
+                     goal_tolerance_m: float = 0.3) -> float:
+    """The largest of ``margins`` [m] at which a disc of radius ``radius + margin`` [m] can move
+    from ``start`` (2,) [m] to within ``goal_tolerance_m`` of ``goal`` (2,) [m] past the
+    ``static`` shapely geometries (parked footprints, obstacle parts), NaN where none can.
+
+    A grid of ``cell_m`` cells over the square ``extent_m`` (4-connected free cell centres);
+    the start counts from the nearest free cell within 5 cells. A disc that fits is a
+    sufficient test for the polygon inside it, so a robot left at the end with a margin here
+    had a way to its goal; the clearance the controller keeps decides whether it takes it.
+    """
+    from scipy import ndimage
+
+    xs = np.arange(extent_m[0], extent_m[1] + 0.5 * cell_m, cell_m)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    ix, iy = (np.clip(np.round((np.asarray(start, float) - extent_m[0]) / cell_m), 0, len(xs) - 1)
+              .astype(int))
+    at_goal = np.hypot(gx - goal[0], gy - goal[1]) < goal_tolerance_m
+    union = shapely.union_all(list(static))
+    best = float("nan")
+    for m in sorted(margins):
+        blocked = shapely.buffer(union, radius + m)
+        shapely.prepare(blocked)
+        lab, _ = ndimage.label(~shapely.contains_xy(blocked, gx, gy))
+        near = lab[max(ix - 5, 0):ix + 6, max(iy - 5, 0):iy + 6]
+        if set(np.unique(near[near > 0])) & set(np.unique(lab[at_goal & (lab > 0)])):
+            best = float(m)
+        else:
+            break  # a wider disc fits through no gap that a narrower one does not
+    return best
 
 
 def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> list[dict]:
@@ -73,7 +109,9 @@ def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> li
     footprint, how many parked footprints lie within 1 m of that goal, and whether the goal lies
     inside the disc a disc-based planner (ORCA, AVOCADO) keeps free round a parked robot
     (circumscribed radius + ``disc_margin_m`` each, less the 0.3 m arrival tolerance), which
-    such a planner can never reach.
+    such a planner can never reach, and :func:`disc_path_margin`: the largest clearance of
+    ``DISC_MARGINS_M`` at which a disc of its circumscribed radius still has a way from where it
+    stands to its goal past the parked robots and obstacle parts (NaN = none).
 
     Args:
         td: final observation; episodes: (B,) the episode index of each world (the first
@@ -90,6 +128,9 @@ def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> li
     world = to_world(foot, state).numpy()
     radius = foot.norm(dim=-1).amax(-1).numpy()
     pos = state[..., :2].numpy()
+    obs = td.get(K.OBSTACLE_VERTICES, None)
+    obstacles = [[] if obs is None or not obs.shape[1]
+                 else list(shapely.polygons(obs[w].double().numpy())) for w in range(len(episodes))]
     rows = []
     for w, ep in enumerate(episodes):
         polys = shapely.polygons(world[w])
@@ -113,5 +154,7 @@ def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> li
                 "goal_to_parked_m": nearest(parked, g),
                 "parked_within_1m": int(sum(g.distance(polys[j]) < 1.0 for j in parked)),
                 "goal_disc_blocked": bool(disc.any()),
+                "disc_path_margin_m": disc_path_margin(pos[w, i], goal[w, i], float(radius[w, i]),
+                                                       [polys[j] for j in parked] + obstacles[w]),
             })
     return rows
