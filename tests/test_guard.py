@@ -543,10 +543,17 @@ def test_search_fallback_backs_a_pressed_robot_away_where_braking_leaves_it_stan
     assert brake.get(GUARD)[0, 0, 0]
     assert torch.equal(brake.get(K.ACTION)[0, 0], torch.zeros(2, dtype=torch.float64))
     guard = BrakeGuard(LIM, margin_m=0.005, fallback="search")
-    out = guard(_td(state, vel, foot, goal, cmd.clone(), stopped))
+    td = _td(state, vel, foot, goal, cmd.clone(), stopped)
+    td.set(K.PLAN_CONTROLS, torch.zeros(1, 2, 5, 2, dtype=torch.float64))
+    td.set(K.PLAN_STATES, torch.zeros(1, 2, 6, 3, dtype=torch.float64))
+    out = guard(td)
     assert out.get(GUARD)[0, 0, 0]  # the MPC's command was replaced
     chosen = out.get(K.ACTION)[0, 0]
     assert chosen[0] < 0 and guard.searched == 1 and guard.found == 1
+    # The written plan is what the robot now does: the chosen command, then braking.
+    assert torch.equal(out.get(K.PLAN_CONTROLS)[0, 0, 0], chosen)
+    torch.testing.assert_close(out.get(K.PLAN_STATES)[0, 0, 1],
+                               unicycle_step(state[0, 0], chosen, LIM.dt_s))
     parked = shapely.polygons(to_world(foot[0, 1], state[0, 1]).numpy())
     assert _closest_go_then_brake(foot, state, chosen, parked) > 0.005
     # Every candidate that would have been nearer the MPC's command fails the same oracle.

@@ -91,8 +91,13 @@ def disc_path_margin(start, goal, radius: float, static, margins=DISC_MARGINS_M,
         blocked = shapely.buffer(union, radius + m)
         shapely.prepare(blocked)
         lab, _ = ndimage.label(~shapely.contains_xy(blocked, gx, gy))
-        near = lab[max(ix - 5, 0):ix + 6, max(iy - 5, 0):iy + 6]
-        if set(np.unique(near[near > 0])) & set(np.unique(lab[at_goal & (lab > 0)])):
+        x0, y0 = max(ix - 5, 0), max(iy - 5, 0)
+        near = lab[x0:ix + 6, y0:iy + 6]
+        free = np.argwhere(near > 0)
+        if not len(free):
+            break
+        fx, fy = free[np.argmin(np.hypot(free[:, 0] + x0 - ix, free[:, 1] + y0 - iy))]
+        if near[fx, fy] in set(np.unique(lab[at_goal & (lab > 0)])):
             best = float(m)
         else:
             break  # a wider disc fits through no gap that a narrower one does not

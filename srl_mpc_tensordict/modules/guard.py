@@ -335,23 +335,22 @@ class BrakeGuard(TensorDictModuleBase):
         unsafe = self._unsafe(tensordict, foot, ego, hyps, active, seen, margin)
         unsafe &= (go - brake).abs().amax(-1) > 0  # braking already: nothing to change
 
-        fallback = brake
+        fallback, found = brake, None
         if self.fallback == "search" and unsafe.any():
-            fallback = self._search(tensordict, foot, s_ego, u_ego, go, brake, goal, stopped,
-                                    hyps, unsafe, seen, margin)
-        unsafe = unsafe.to(action.device)
-        out = torch.where(unsafe[..., None], fallback.to(action), action)
+            fallback, found = self._search(tensordict, foot, s_ego, u_ego, go, brake, goal,
+                                           stopped, hyps, unsafe, seen, margin)
+        out = torch.where(unsafe.to(action.device)[..., None], fallback.to(action), action)
         tensordict.set(K.ACTION, out)
-        tensordict.set(GUARD, unsafe[..., None])
+        tensordict.set(GUARD, unsafe.to(action.device)[..., None])
         if unsafe.any() and K.PLAN_CONTROLS in tensordict.keys(True):
-            self._write_brake_plan(tensordict, s_ego, u_ego, unsafe)
+            self._write_brake_plan(tensordict, s_ego, u_ego, unsafe, fallback, found)
         return tensordict
 
     def _search(self, td, foot, s_ego, u_ego, go, brake, goal, stopped, hyps, unsafe, seen,
-                margin) -> torch.Tensor:
+                margin) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, 2): for each robot in ``unsafe`` the candidate command nearest ``go`` (in units
         of dv_max, dω_max) whose "apply once, then brake" clears the same check, else ``brake``;
-        ``brake`` for the others. Candidates: v0 + {-dv, 0, dv} × ω0 + {-dω, 0, dω} less (v0, ω0)
+        ``brake`` for the others; and (B, N) bool, where a candidate was found. Candidates: v0 + {-dv, 0, dv} × ω0 + {-dω, 0, dω} less (v0, ω0)
         itself, and (braking v, ``go``'s ω); clipped to the bounds, each distinct from ``brake``."""
         lim = self.limits
         v0, w0 = u_ego[..., 0], u_ego[..., 1]
@@ -384,13 +383,18 @@ class BrakeGuard(TensorDictModuleBase):
             got, todo = got | found, todo & bad
         self.searched += int(unsafe.sum())
         self.found += int(got.sum())
-        return best
+        return best, got
 
-    def _write_brake_plan(self, td, state, vel, unsafe):
+    def _write_brake_plan(self, td, state, vel, unsafe, first, found=None):
+        """Replace the plan of every ``unsafe`` robot by what it now does: braking, or where
+        the search ``found`` a command, ``first`` (B, N, 2) and then braking."""
         plan_u = td.get(K.PLAN_CONTROLS)
         T = plan_u.shape[-2]
-        bu = brake_controls(vel, self.limits, T).to(plan_u.device)
-        bs = unicycle_rollout(state, bu.cpu(), self.limits.dt_s).to(plan_u.device)
+        bu = brake_controls(vel, self.limits, T)
+        if found is not None and found.any():
+            bu = torch.where(found[..., None, None], self._braking(first, T).movedim(0, -2), bu)
+        bs = unicycle_rollout(state, bu, self.limits.dt_s).to(plan_u.device)
+        bu = bu.to(plan_u.device)
         m = unsafe[..., None, None]
         td.set(K.PLAN_CONTROLS, torch.where(m, bu.to(plan_u.dtype), plan_u))
         if K.PLAN_STATES in td.keys(True):
