@@ -150,3 +150,23 @@ def test_speed_options_reach_the_training_formulation():
     assert plain.detour_keep_path is False and plain.gsf_backend == "shapely"
     with pytest.raises(ValueError, match="gsf_backend='geos'"):
         TrainConfig(gsf_backend="geos")
+
+
+def test_guard_and_cap_options_reach_the_training_formulation():
+    """``guard_fallback``, ``detour_margin_m`` and ``static_d_safe_m`` set the training env's
+    Formulation from a config section or a flag (a float flag parses as a float); unset, the
+    preset's; a bad value is refused up front with the field's name."""
+    nested = yaml.safe_load("formulation:\n  guard_fallback: search\n  detour_margin_m: 0.0\n"
+                            "  static_d_safe_m: 0.08\n")
+    form = TrainConfig(**nested_to_flat(nested)).formulation_preset()
+    assert (form.guard_fallback, form.detour_margin_m, form.static_d_safe_m) == ("search", 0.0, 0.08)
+    plain = TrainConfig().formulation_preset()
+    assert (plain.guard_fallback, plain.detour_margin_m, plain.static_d_safe_m) == ("brake", 0.1, 0.15)
+    args = build_parser().parse_args(["--static-d-safe-m", "0.05", "--guard-fallback", "search"])
+    cfg = config_from_args(args)
+    assert cfg.static_d_safe_m == 0.05 and isinstance(cfg.static_d_safe_m, float)
+    assert cfg.formulation_preset().guard_fallback == "search"
+    with pytest.raises(ValueError, match="guard_fallback"):
+        TrainConfig(guard_fallback="swerve")
+    with pytest.raises(ValueError, match="static_d_safe_m"):
+        TrainConfig(static_d_safe_m=-0.1)

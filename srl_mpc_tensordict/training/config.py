@@ -139,6 +139,11 @@ class TrainConfig:
         detour_keep_path, gsf_backend: ``Formulation.detour_keep_path`` and
             ``Formulation.gsf_backend`` of the training env and the exported policy, two speed
             options (None = the preset's value: off and ``"shapely"``).
+        guard_fallback, detour_margin_m, static_d_safe_m: ``Formulation.guard_fallback``,
+            ``Formulation.detour_margin_m`` and ``Formulation.static_d_safe_m`` of the training env
+            and the exported policy, so that a policy trains with the controller it will run with,
+            e.g. ``configs/variants/srl_mpc_guard_search_cap.yaml`` (None = the preset's value:
+            ``"brake"``, 0.1 m and 0.15 m; this config cannot switch the static cap off).
     """
 
     frames: int = 10_000_000
@@ -193,6 +198,9 @@ class TrainConfig:
     guard: bool | None = None
     detour_keep_path: bool | None = None
     gsf_backend: str | None = None
+    guard_fallback: str | None = None
+    detour_margin_m: float | None = None
+    static_d_safe_m: float | None = None
 
     def validates_at(self, batch: int) -> bool:
         """Whether training validates after its ``batch``-th batch (1-based)."""
@@ -248,7 +256,8 @@ class TrainConfig:
             self.formulation_preset()
         except ValueError as err:
             raise ValueError(f"TrainConfig: formulation / detour / guard / detour_keep_path / "
-                             f"gsf_backend: {err}") from None
+                             f"gsf_backend / guard_fallback / detour_margin_m / static_d_safe_m: "
+                             f"{err}") from None
         self.validation_cells()  # and malformed validation cells
         try:
             self.reward_config()
@@ -303,8 +312,12 @@ class TrainConfig:
 
         extra = {k: bool(getattr(self, k)) for k in ("detour", "guard", "detour_keep_path")
                  if getattr(self, k) is not None}
-        if self.gsf_backend is not None:
-            extra["gsf_backend"] = self.gsf_backend
+        for k in ("gsf_backend", "guard_fallback"):
+            if getattr(self, k) is not None:
+                extra[k] = str(getattr(self, k))
+        for k in ("detour_margin_m", "static_d_safe_m"):
+            if getattr(self, k) is not None:
+                extra[k] = float(getattr(self, k))
         return Formulation.preset(self.formulation, **extra)
 
     def reward_config(self):
@@ -398,7 +411,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
                "reward_world_stall"),
     "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard",
-                    "detour_keep_path", "gsf_backend"),
+                    "detour_keep_path", "gsf_backend", "guard_fallback", "detour_margin_m",
+                    "static_d_safe_m"),
     "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "val_cells",
             "ckpt_every",
             "out_dir", "tracking_uri", "experiment", "run_name"),
@@ -465,6 +479,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         kind = type(default) if default is not None else str
         if "bool" in str(f.type):
             kind = _parse_bool
+        elif default is None and "float" in str(f.type):
+            kind = float
         help_ = f"default: {default!r}"
         if f.name == "collector":
             help_ += f"; one of {', '.join(COLLECTORS)}"
