@@ -114,6 +114,9 @@ class Formulation:
             along at its last step, and in sight of it, follows that path on instead of the
             shortest path from where it stands, so that it does not flip sides round an obstacle
             while it turns (0 = off: the shortest path from its own cell on every step).
+        detour_penalty: cost factor of a grid cell closer than the needed clearance to a stopped
+            robot or obstacle part (>= 1; 20 by default). High: a detour goes a long way round
+            rather than through a gap narrower than 2 × clearance; low: it takes the gap.
 
     MPC side (the QP ``SRLMPCModule`` solves):
         n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
@@ -207,6 +210,7 @@ class Formulation:
     detour_goal_shift_m: float = _option(0.0, ("detour",))
     detour_keep_path: bool = _option(False, ("detour",))
     detour_commit_m: float = _option(0.0, ("detour",))
+    detour_penalty: float = _option(20.0, ("detour",))
     n_cbf: int = _option(3, ("qp",))
     hocbf_horizon: int = _option(3, ("qp",))
     gamma: float = _option(0.9, ("qp",))
@@ -278,6 +282,9 @@ class Formulation:
                              "(every robot) or > 0")
         if not self.detour_lookahead_m > 0:
             raise ValueError(f"Formulation: detour_lookahead_m={self.detour_lookahead_m} must be > 0")
+        if not self.detour_penalty >= 1:
+            raise ValueError(f"Formulation: detour_penalty={self.detour_penalty} must be >= 1 "
+                             "(the cost factor of a cell inside the clearance; 1 = no penalty)")
 
     @classmethod
     def literal(cls, **overrides) -> Formulation:

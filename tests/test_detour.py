@@ -184,6 +184,7 @@ def test_env_reference_aims_round_a_parked_wall(reference):
     ({"detour_margin_m": -0.1}, "detour_margin_m"),
     ({"detour_replan_m": -0.1}, "detour_replan_m"),
     ({"detour_commit_m": -0.5}, "detour_commit_m=-0.5"),
+    ({"detour_penalty": 0.5}, "detour_penalty=0.5"),
 ])
 def test_bad_detour_settings_are_rejected(fields, match):
     with pytest.raises(ValueError, match=match):
@@ -574,3 +575,33 @@ def test_keep_path_skips_the_search_only_while_the_path_stays_shortest():
         assert planner.searches == searches + 1
         cost, shortest = cost_and_shortest(planner, moved, on)
         assert cost == pytest.approx(shortest, rel=1e-12)
+
+
+def test_detour_penalty_trades_a_narrow_gap_against_the_long_way_round():
+    """A wall across the line with one gap narrower than twice the needed clearance (so its
+    cells cost ``penalty``) but wide enough for the robot's disc: the default penalty (20) goes
+    round the wall's end, a low one through the gap. Oracle: shapely's distances of the
+    followed path to the wall."""
+    # Boxes 0.6 m wide along x = 5; a 0.7 m gap between the two middle ones (edges at y 4.65 and
+    # 5.35), 0.1 m gaps elsewhere (too narrow for the 0.3 m disc). Needed clearance 0.3 + 0.25 m.
+    ys = [5.0 + s * (0.65 + 0.7 * k) for s in (-1, 1) for k in range(5)]
+    wall = _boxes([(5.0, y) for y in ys])
+    union = shapely.union_all(wall)
+    gap = shapely.box(4.7, 4.65, 5.3, 5.35)
+    assert gap.distance(union) < 1e-9 and 2 * RADIUS < 0.7 < 2 * (RADIUS + 0.25)
+    start, goal = (3.0, 5.0), (7.0, 5.0)
+    n = len(wall) + 1
+    around = _follow(ParkedDetour(1, n, margin_m=0.25), wall, start, goal, steps=600)
+    through = _follow(ParkedDetour(1, n, margin_m=0.25, penalty=1.5), wall, start, goal, steps=600)
+    for trail in (around, through):
+        assert np.linalg.norm(trail[-1] - np.array(goal)) < 0.05
+        assert not shapely.LineString(trail).intersects(union)
+    assert np.abs(around[:, 1] - 5.0).max() > abs(ys[-1] - 5.0)  # past the wall's end
+    assert np.abs(through[:, 1] - 5.0).max() < 0.5  # through the gap
+    assert shapely.LineString(through).distance(union) >= RADIUS - 0.1  # the disc, within a cell
+    assert len(through) < 0.6 * len(around)
+    with pytest.raises(ValueError, match="detour_penalty=0.5"):
+        Formulation(detour_penalty=0.5)
+    env = make_env("random_polygon", n_robots=3, num_envs=1, seed=1,
+                   formulation=Formulation(detour_penalty=3.0))
+    assert find_perception(env).perceiver.detour.penalty == 3.0

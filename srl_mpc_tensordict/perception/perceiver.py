@@ -110,7 +110,8 @@ class Perceiver:
         self.detour = (ParkedDetour(b, n, extent_m=extent_m, margin_m=d.detour_margin_m,
                                     lookahead_m=d.detour_lookahead_m,
                                     goal_shift_m=d.detour_goal_shift_m, replan_m=d.detour_replan_m,
-                                    keep_path=d.detour_keep_path, commit_m=d.detour_commit_m)
+                                    keep_path=d.detour_keep_path, commit_m=d.detour_commit_m,
+                                    penalty=d.detour_penalty)
                        if d.detour else None)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
