@@ -1,3 +1,4 @@
+# Stage 9 of results/srl_mpc/README.md (tried, not shipped).
 # configs/srl_mpc_mix_val.yaml with the searching guard and the goal-side cap in the loop, so the
 # policy trains with the controller of configs/variants/srl_mpc_guard_search_cap.yaml:
 #   python lightning_jobs/train.py --config configs/srl_mpc_mix_search.yaml --threads 1
