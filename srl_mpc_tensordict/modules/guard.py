@@ -366,21 +366,32 @@ class BrakeGuard(TensorDictModuleBase):
         cost = ((cands - go) / scale).abs().sum(-1)  # (C, B, N)
         cost = torch.where(((cands - brake) / scale).abs().amax(-1) > 1e-9, cost,
                            torch.full_like(cost, math.inf))  # braking is the last resort anyway
-        best = brake.clone()
-        order = cost.argsort(dim=0, stable=True)  # (C, B, N): each robot's candidates, cheapest first
-        todo, got = unsafe.clone(), torch.zeros_like(unsafe)
-        for rank in range(len(cands)):  # rank r: every robot's r-th cheapest candidate at once
-            idx = order[rank]  # (B, N)
-            c = cands.gather(0, idx[None, ..., None].expand(1, *idx.shape, 2))[0]
-            ok_cost = cost.gather(0, idx[None])[0]
-            todo = todo & torch.isfinite(ok_cost)
-            if not todo.any():
-                break
-            ego = self._rollout(s_ego, self._braking(c, self.n_steps), goal, stopped)
-            bad = self._unsafe(td, foot, ego, hyps, todo, seen, margin)
-            found = todo & ~bad
-            best = torch.where(found[..., None], c, best)
-            got, todo = got | found, todo & bad
+        # Every candidate of every rejected robot in one guard pass: the C candidates become C
+        # copies of the worlds that hold a rejected robot (a robot's check reads only its own
+        # rollout and the others' hypotheses, so each copy's answer is the one a pass of that
+        # candidate alone gives). The cheapest candidate that passes is the one a search in
+        # cost order stops at.
+        C = len(cands)
+        b, n = unsafe.shape
+        todo = unsafe[None] & torch.isfinite(cost)  # (C, B, N)
+        best, got = brake.clone(), torch.zeros_like(unsafe)
+        rows = todo.reshape(C * b, n).any(-1).nonzero()[:, 0]  # copies c·B + world to check
+        if len(rows):
+            w = rows % b
+            ego = self._rollout(s_ego[w], self._braking(cands.reshape(C * b, n, 2)[rows],
+                                                        self.n_steps), goal[w], stopped[w])
+            obstacles = td.get(K.OBSTACLE_VERTICES, None)
+            bad = torch.zeros(C * b, n, dtype=torch.bool)
+            bad[rows] = self._unsafe(None, foot[w], ego, hyps[:, w], todo.reshape(C * b, n)[rows],
+                                     seen[w], margin[w],
+                                     obstacles=None if obstacles is None else obstacles[w])
+            bad = bad.reshape(C, b, n)
+            order = cost.argsort(dim=0, stable=True)  # (C, B, N): cheapest first
+            ok = (todo & ~bad).gather(0, order)  # (C, B, N), in each robot's cost order
+            got = ok.any(0)
+            first = order.gather(0, ok.to(torch.int8).argmax(0)[None])[0]  # (B, N)
+            c = cands.gather(0, first[None, ..., None].expand(1, b, n, 2))[0]
+            best = torch.where(got[..., None], c, best)
         self.searched += int(unsafe.sum())
         self.found += int(got.sum())
         return best, got
@@ -444,10 +455,12 @@ class BrakeGuard(TensorDictModuleBase):
         dist = torch.cdist(p_e, p_h, compute_mode="donot_use_mm_for_euclid_dist")
         return dist - (r + reach_e)[:, :, None] - (r + reach_h)[:, None, :] <= gap + 1e-6
 
-    def _unsafe(self, td, foot, ego, hyps, active, seen, margin) -> torch.Tensor:
+    def _unsafe(self, td, foot, ego, hyps, active, seen, margin, obstacles=None) -> torch.Tensor:
         """(B, N) bool: A_i (``ego`` (B, N, L+1, 3)) comes within the margin of a sensed robot's
         hypothesis (``hyps``: (H, B, N, L+1, 3), one row per hypothesis) at an instant
-        k = 1..L, touches one between two instants, or does either with an obstacle part."""
+        k = 1..L, touches one between two instants, or does either with an obstacle part
+        (``obstacles`` (B, M, W, 2), default: the tensordict's ``OBSTACLE_VERTICES``; ``td``
+        may be None where they are given or there are none)."""
         b, n = ego.shape[:2]
         m = float(margin.max())  # the broad phase uses the largest row margin
         r = foot.norm(dim=-1).amax(-1)  # (B, N) bounding disc about the reference point
@@ -468,7 +481,8 @@ class BrakeGuard(TensorDictModuleBase):
         a0, a1 = [ego[bi, i, k]], [ego[bi, i, k + 1]]
         c0, c1 = [hyps[hi, bi, j, k]], [hyps[hi, bi, j, k + 1]]
         rows, thr = [bi * n + i], [margin[bi]]
-        obstacles = td.get(K.OBSTACLE_VERTICES, None)
+        if obstacles is None and td is not None:
+            obstacles = td.get(K.OBSTACLE_VERTICES, None)
         if obstacles is not None and obstacles.shape[1]:
             for out, x in zip((body_a, body_b, a0, a1, c0, c1, rows, thr),
                               self._obstacle_candidates(obstacles, foot, ego, r, active, m)):
