@@ -32,20 +32,7 @@ def sequential_search(self, td, foot, s_ego, u_ego, go, brake, goal, stopped, hy
                       margin):
     """The baseline: the same candidates and costs, one guard pass per rank (every rejected
     robot's r-th cheapest candidate at once), until each robot has one that passes."""
-    lim = self.limits
-    v0, w0 = u_ego[..., 0], u_ego[..., 1]
-    cands = [torch.stack([brake[..., 0], go[..., 1]], -1)]
-    for a in (-lim.dv_max_mps, 0.0, lim.dv_max_mps):
-        for w in (-lim.dw_max_radps, 0.0, lim.dw_max_radps):
-            if a or w:
-                cands.append(torch.stack([v0 + a, w0 + w], -1))
-    cands = torch.stack(cands)
-    cands = torch.stack([cands[..., 0].clamp(lim.v_min_mps, lim.v_max_mps),
-                         cands[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)], -1)
-    scale = torch.tensor([lim.dv_max_mps, lim.dw_max_radps], dtype=go.dtype)
-    cost = ((cands - go) / scale).abs().sum(-1)
-    cost = torch.where(((cands - brake) / scale).abs().amax(-1) > 1e-9, cost,
-                       torch.full_like(cost, float("inf")))
+    cands, cost = self.search_candidates(u_ego, go, brake)
     best = brake.clone()
     order = cost.argsort(dim=0, stable=True)
     todo, got = unsafe.clone(), torch.zeros_like(unsafe)

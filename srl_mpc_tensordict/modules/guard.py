@@ -339,19 +339,18 @@ class BrakeGuard(TensorDictModuleBase):
         if self.fallback == "search" and unsafe.any():
             fallback, found = self._search(tensordict, foot, s_ego, u_ego, go, brake, goal,
                                            stopped, hyps, unsafe, seen, margin)
-        out = torch.where(unsafe.to(action.device)[..., None], fallback.to(action), action)
-        tensordict.set(K.ACTION, out)
-        tensordict.set(GUARD, unsafe.to(action.device)[..., None])
+        flag = unsafe.to(action.device)[..., None]
+        tensordict.set(K.ACTION, torch.where(flag, fallback.to(action), action))
+        tensordict.set(GUARD, flag)
         if unsafe.any() and K.PLAN_CONTROLS in tensordict.keys(True):
             self._write_brake_plan(tensordict, s_ego, u_ego, unsafe, fallback, found)
         return tensordict
 
-    def _search(self, td, foot, s_ego, u_ego, go, brake, goal, stopped, hyps, unsafe, seen,
-                margin) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, 2): for each robot in ``unsafe`` the candidate command nearest ``go`` (in units
-        of dv_max, dω_max) whose "apply once, then brake" clears the same check, else ``brake``;
-        ``brake`` for the others; and (B, N) bool, where a candidate was found. Candidates: v0 + {-dv, 0, dv} × ω0 + {-dω, 0, dω} less (v0, ω0)
-        itself, and (braking v, ``go``'s ω); clipped to the bounds, each distinct from ``brake``."""
+    def search_candidates(self, u_ego, go, brake) -> tuple[torch.Tensor, torch.Tensor]:
+        """The search's candidates (C, B, N, 2) and their costs (C, B, N): v0 + {-dv, 0, dv} ×
+        ω0 + {-dω, 0, dω} less (v0, ω0) itself, and (braking v, ``go``'s ω), clipped to the
+        bounds; cost = the distance to ``go`` in units of (dv_max, dω_max), inf where a
+        candidate is ``brake`` itself (braking is the last resort anyway)."""
         lim = self.limits
         v0, w0 = u_ego[..., 0], u_ego[..., 1]
         cands = [torch.stack([brake[..., 0], go[..., 1]], -1)]
@@ -359,13 +358,21 @@ class BrakeGuard(TensorDictModuleBase):
             for w in (-lim.dw_max_radps, 0.0, lim.dw_max_radps):
                 if a or w:
                     cands.append(torch.stack([v0 + a, w0 + w], -1))
-        cands = torch.stack(cands)  # (C, B, N, 2)
+        cands = torch.stack(cands)
         cands = torch.stack([cands[..., 0].clamp(lim.v_min_mps, lim.v_max_mps),
                              cands[..., 1].clamp(-lim.w_max_radps, lim.w_max_radps)], -1)
         scale = torch.tensor([lim.dv_max_mps, lim.dw_max_radps], dtype=go.dtype)
-        cost = ((cands - go) / scale).abs().sum(-1)  # (C, B, N)
+        cost = ((cands - go) / scale).abs().sum(-1)
         cost = torch.where(((cands - brake) / scale).abs().amax(-1) > 1e-9, cost,
-                           torch.full_like(cost, math.inf))  # braking is the last resort anyway
+                           torch.full_like(cost, math.inf))
+        return cands, cost
+
+    def _search(self, td, foot, s_ego, u_ego, go, brake, goal, stopped, hyps, unsafe, seen,
+                margin) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, 2): for each robot in ``unsafe`` the cheapest of :meth:`search_candidates`
+        whose "apply once, then brake" clears the same check, else ``brake``; ``brake`` for the
+        others; and (B, N) bool, where a candidate was found."""
+        cands, cost = self.search_candidates(u_ego, go, brake)
         # Every candidate of every rejected robot in one guard pass: the C candidates become C
         # copies of the worlds that hold a rejected robot (a robot's check reads only its own
         # rollout and the others' hypotheses, so each copy's answer is the one a pass of that
