@@ -117,6 +117,11 @@ class Formulation:
         detour_penalty: cost factor of a grid cell closer than the needed clearance to a stopped
             robot or obstacle part (>= 1; 20 by default). High: a detour goes a long way round
             rather than through a gap narrower than 2 × clearance; low: it takes the gap.
+        detour_contact_penalty: cost factor of a grid cell where the robot's circumscribed disc
+            would touch a stopped robot or obstacle part (None = off: such a cell costs
+            ``detour_penalty`` like the rest of the clearance; else >= ``detour_penalty``). High:
+            a detour goes round rather than through a gap the disc does not fit, where the MPC,
+            which keeps d_safe, stalls.
 
     MPC side (the QP ``SRLMPCModule`` solves):
         n_cbf: |N_cbf|, neighbours with HOCBF terms; hocbf_horizon: H_c; gamma: γ.
@@ -134,6 +139,16 @@ class Formulation:
         static_d_safe_range_m: apply ``static_d_safe_m`` only while the robot is within this
             distance of its goal [m] (None = everywhere): a goal next to a parked robot can lie
             closer to it than d_safe allows.
+        static_d_safe_path_m: with ``detour``, also apply ``static_d_safe_m`` (wherever the robot
+            is) while its detour path, from its own cell and over this distance [m], passes
+            closer to the static set than the clearance it plans for: the planner chose a gap
+            narrower than radius + d_safe, and the barrier lets the robot through it (None = off).
+        static_d_safe_stall_steps: a robot whose distance to its goal has not fallen by
+            ``static_d_safe_stall_m`` for this many steps is stalled until it arrives: it applies
+            ``static_d_safe_m`` wherever it is, and its detour plans for radius +
+            min(d_safe, ``static_d_safe_m``) (0 = off). Only robots that would otherwise stay where
+            they are get the narrower clearance; the others keep the default's behaviour.
+        static_d_safe_stall_m: the progress [m] that resets a robot's stall count.
 
     Behind the MPC:
         guard: a robot keeps its MPC command only if, going on and then braking, it stays
@@ -211,6 +226,7 @@ class Formulation:
     detour_keep_path: bool = _option(False, ("detour",))
     detour_commit_m: float = _option(0.0, ("detour",))
     detour_penalty: float = _option(20.0, ("detour",))
+    detour_contact_penalty: float | None = _option(None, ("detour",))
     n_cbf: int = _option(3, ("qp",))
     hocbf_horizon: int = _option(3, ("qp",))
     gamma: float = _option(0.9, ("qp",))
@@ -222,6 +238,9 @@ class Formulation:
     lin_speed_floor_mps: float = _option(0.0, ("qp",))
     static_d_safe_m: float | None = _option(0.15, ("qp",), literal=None)
     static_d_safe_range_m: float | None = _option(1.0, ("perception", "qp"))
+    static_d_safe_path_m: float | None = _option(None, ("perception", "detour"))
+    static_d_safe_stall_steps: int = _option(0, ("perception",))
+    static_d_safe_stall_m: float = _option(0.25, ("perception",))
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
@@ -265,7 +284,7 @@ class Formulation:
         if not 0 < self.guard_noise_filter <= 1:
             raise ValueError(f"Formulation: guard_noise_filter={self.guard_noise_filter} must be "
                              "in (0, 1] (1 = off)")
-        optional = ("static_d_safe_m", "static_d_safe_range_m")  # None = off
+        optional = ("static_d_safe_m", "static_d_safe_range_m", "static_d_safe_path_m")  # None = off
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
                      "guard_noise_k",
                      "detour_margin_m", "detour_goal_shift_m", "detour_replan_m", "detour_commit_m",
@@ -274,6 +293,14 @@ class Formulation:
             if value is not None and not value >= 0:
                 allowed = "None (off) or >= 0" if name in optional else ">= 0"
                 raise ValueError(f"Formulation: {name}={value} must be {allowed}")
+        if not (self.static_d_safe_stall_steps >= 0 and self.static_d_safe_stall_m > 0):
+            raise ValueError(f"Formulation: static_d_safe_stall_steps="
+                             f"{self.static_d_safe_stall_steps} must be >= 0 (0 = off) and "
+                             f"static_d_safe_stall_m={self.static_d_safe_stall_m} > 0")
+        if (self.static_d_safe_stall_steps or self.static_d_safe_path_m is not None) and \
+                self.static_d_safe_m is None:
+            raise ValueError("Formulation: static_d_safe_stall_steps / static_d_safe_path_m "
+                             "need static_d_safe_m (the clearance they apply); it is None")
         if not self.latency_max_steps >= 0:
             raise ValueError(f"Formulation: latency_max_steps={self.latency_max_steps} must be "
                              ">= 0 (0 = off)")
@@ -285,6 +312,10 @@ class Formulation:
         if not self.detour_penalty >= 1:
             raise ValueError(f"Formulation: detour_penalty={self.detour_penalty} must be >= 1 "
                              "(the cost factor of a cell inside the clearance; 1 = no penalty)")
+        if self.detour_contact_penalty is not None and not (
+                self.detour_contact_penalty >= self.detour_penalty):
+            raise ValueError(f"Formulation: detour_contact_penalty={self.detour_contact_penalty} "
+                             f"must be None (off) or >= detour_penalty={self.detour_penalty}")
 
     @classmethod
     def literal(cls, **overrides) -> Formulation:

@@ -7,6 +7,7 @@ import pytest
 import shapely
 import torch
 
+from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict.config import Formulation
 from srl_mpc_tensordict.envs import make_env
 from srl_mpc_tensordict.guidance.detour import ParkedDetour
@@ -605,3 +606,181 @@ def test_detour_penalty_trades_a_narrow_gap_against_the_long_way_round():
     env = make_env("random_polygon", n_robots=3, num_envs=1, seed=1,
                    formulation=Formulation(detour_penalty=3.0))
     assert find_perception(env).perceiver.detour.penalty == 3.0
+
+
+def _gap_wall(narrow=0.5, wide=0.9, wide_y=7.5):
+    """A wall of long boxes along x = 5 (0.6 m thick, y 1 → 9.5) with two gaps: one at y = 5,
+    ``narrow`` wide (narrower than the 0.6 m disc of ``_follow``), and one at ``wide_y``,
+    ``wide`` wide (the disc fits, but closer than radius + margin to both sides)."""
+    cuts = sorted([(5.0 - narrow / 2, 5.0 + narrow / 2), (wide_y - wide / 2, wide_y + wide / 2)])
+    edges = [1.0] + [e for c in cuts for e in c] + [9.5]
+    return [shapely.box(4.7, lo, 5.3, hi) for lo, hi in zip(edges[::2], edges[1::2])]
+
+
+def _follow_disc(planner, polys, start, goal, disc, steps=600):
+    """``_follow`` with each robot's disc radius passed for ``contact_penalty``."""
+    aim = planner.aim
+    planner.aim = lambda *a, **k: aim(*a, **k, disc=np.full((1, len(polys) + 1), disc))
+    try:
+        return _follow(planner, polys, start, goal, steps=steps)
+    finally:
+        planner.aim = aim
+
+
+def test_contact_penalty_keeps_the_detour_out_of_a_gap_the_disc_does_not_fit():
+    """A wall with a short way through a gap narrower than the robot's disc and a longer one
+    through a gap it fits: with a low ``penalty`` both gaps cost alike per cell, and the detour
+    takes the short one; ``contact_penalty`` charges the cells where the disc would touch, and the
+    detour takes the gap the disc fits. Oracle: shapely's distances of the followed paths."""
+    wall = _gap_wall()
+    union = shapely.union_all(wall)
+    start, goal, n = (3.0, 5.0), (7.0, 5.0), len(wall) + 1
+    # RADIUS (0.3 m) is both the needed clearance and the disc; the margin makes the 0.9 m gap
+    # narrower than the clearance planned for (2 × 0.55 m) and the 0.5 m gap narrower than the disc.
+    plain = _follow_disc(ParkedDetour(1, n, margin_m=0.25, penalty=1.5), wall, start, goal, RADIUS)
+    tiered = _follow_disc(ParkedDetour(1, n, margin_m=0.25, penalty=1.5, contact_penalty=400.0),
+                          wall, start, goal, RADIUS)
+    for trail in (plain, tiered):
+        assert np.linalg.norm(trail[-1] - np.array(goal)) < 0.05
+        assert not shapely.LineString(trail).intersects(union)
+    assert np.abs(plain[:, 1] - 5.0).max() < 0.5  # through the narrow gap, where the disc
+    assert shapely.LineString(plain).distance(union) < RADIUS - 0.03  # cannot keep clear
+    crossing = tiered[np.argmin(np.abs(tiered[:, 0] - 5.0)), 1]
+    assert 7.05 < crossing < 7.95  # through the wide gap
+    # The planned path keeps the disc clear on shapely's distances, within the map's rounding of
+    # a cell at the wall's corners (the follower cuts corners along its lines of sight).
+    planner = ParkedDetour(1, n, margin_m=0.25, penalty=1.5, contact_penalty=400.0)
+    _follow_disc(planner, wall, start, goal, RADIUS, steps=1)
+    field = planner._fields[(0, 0)][1]
+    s_cell, g_cell = planner._cells(np.array(start)), planner._cells(np.array(goal))
+    cells = planner._trace(field, s_cell[0] * planner.size + s_cell[1],
+                           g_cell[0] * planner.size + g_cell[1])
+    pts = planner.lo + planner.cell * np.stack([cells // planner.size, cells % planner.size], -1)
+    assert min(shapely.Point(p).distance(union) for p in pts) >= RADIUS - planner.cell
+    # Off (None) or equal to penalty, the tier changes nothing.
+    same = _follow_disc(ParkedDetour(1, n, margin_m=0.25, penalty=1.5, contact_penalty=1.5),
+                        wall, start, goal, RADIUS)
+    np.testing.assert_array_equal(same, plain)
+
+
+def test_contact_penalty_settings_are_checked_and_reach_the_planner():
+    with pytest.raises(ValueError, match="detour_contact_penalty=10"):
+        Formulation(detour_contact_penalty=10.0)  # below detour_penalty (20)
+    with pytest.raises(ValueError, match="contact_penalty=1"):
+        ParkedDetour(1, 1, penalty=2.0, contact_penalty=1.0)
+    with pytest.raises(ValueError, match="disc"):
+        ParkedDetour(1, 2, contact_penalty=50.0).aim(
+            np.zeros((1, 2, 2)), np.ones((1, 2, 2)), np.full((1, 2), 0.3),
+            np.array([[True, False]]), np.array([[False, True]]),
+            np.zeros((1, 2, 4, 2)) + np.array(_square(0.2)))
+    env = make_env("random_polygon", n_robots=3, num_envs=1, seed=1,
+                   formulation=Formulation(detour_contact_penalty=300.0, static_d_safe_path_m=1.0))
+    planner = find_perception(env).perceiver.detour
+    assert planner.contact_penalty == 300.0 and planner.narrow_steps == 10
+    assert find_perception(make_env("random_polygon", n_robots=3, num_envs=1, seed=1)
+                           ).perceiver.detour.contact_penalty is None
+    with pytest.raises(ValueError, match="static_d_safe_path_m=-1"):
+        Formulation(static_d_safe_path_m=-1.0)
+
+
+def test_narrow_flags_a_robot_whose_path_ahead_takes_a_gap_narrower_than_its_clearance():
+    """``narrow_m``: a robot whose path, within that distance, passes a cell closer than its
+    needed clearance is flagged; far from the gap, or on a free line, it is not. Oracle: the
+    gap's width against 2 × (radius + margin), from shapely."""
+    wall = _gap_wall(narrow=0.05, wide=0.9)  # the 0.05 m gap is closed for the 0.6 m disc
+    gap = shapely.box(4.7, 7.05, 5.3, 7.95)
+    assert gap.distance(shapely.union_all(wall)) < 1e-9 and 2 * RADIUS < 0.9 < 2 * (RADIUS + 0.25)
+    n = len(wall) + 1
+    stopped = np.ones((1, n), dtype=bool)
+    stopped[0, 0] = False
+    shapes = _vertices(wall)
+    planner = ParkedDetour(1, n, margin_m=0.25, penalty=1.5, narrow_m=1.0)
+
+    def flag(p, g=(7.0, 7.5)):
+        pos = np.zeros((1, n, 2))
+        pos[0, 0] = p
+        goal = pos.copy()
+        goal[0, 0] = g
+        planner.aim(pos, goal, np.full((1, n), RADIUS), ~stopped, stopped, shapes)
+        return bool(planner.narrow[0, 0])
+
+    assert flag((4.0, 7.5))  # 0.7 m before the gap's mouth, heading through it
+    assert not flag((1.5, 7.5))  # 3.2 m before it: farther than narrow_m
+    assert not flag((1.5, 7.5), g=(1.5, 9.0))  # a free line: no detour, no flag
+    off = ParkedDetour(1, n, margin_m=0.25, penalty=1.5)
+    pos = np.zeros((1, n, 2))
+    pos[0, 0] = (4.0, 7.5)
+    goal = pos.copy()
+    goal[0, 0] = (7.0, 7.5)
+    off.aim(pos, goal, np.full((1, n), RADIUS), ~stopped, stopped, shapes)
+    assert not off.narrow.any()
+
+
+def test_static_d_safe_path_m_flags_the_static_neighbours_of_a_robot_in_a_narrow_gap():
+    """In the env: robot 0 heads for a goal 3 m beyond a parked wall whose only passage is
+    narrower than its circumscribed radius + d_safe + margin but wider than its disc. Its
+    parked neighbours are static for the barrier (``("agents", "gsf", "static")``) with
+    ``static_d_safe_path_m``, and not without it (its goal is farther than
+    ``static_d_safe_range_m``)."""
+    foot = _square(0.2)  # circumradius 0.283 m: a disc 0.57 m across
+    robots = [{"start": [4.2, 5.0, 0.0], "goal": [8.0, 5.0], "footprint": foot}]
+    # A wall of 0.6 m squares along x = 5, 0.1 m apart, with one 0.8 m gap at y = 5.
+    ys = [5.0 + s * (0.7 + 0.7 * k) for s in (-1, 1) for k in range(6)]
+    robots += [{"start": [5.0, y, 0.0], "goal": [5.0, y], "footprint": _square(0.3)} for y in ys]
+    flags = {}
+    for path_m in (None, 1.0):
+        f = Formulation(detour_penalty=1.5, static_d_safe_m=0.08, static_d_safe_range_m=1.0,
+                        static_d_safe_path_m=path_m, detour_margin_m=0.1, sensing_range_m=None)
+        env = make_env("custom", robots=robots, formulation=f)
+        td = env.reset()
+        td.set(("agents", "action"), torch.zeros(1, len(robots), 2))
+        td = env.step(td)  # the wall parks at step 1
+        assert td["next", "agents", "arrived"][0, 1:].all()
+        nxt = td["next"]
+        nbr = nxt.get(K.GSF_NEIGHBOR)[0, 0]
+        assert (nbr >= 1).all()  # its neighbours are parked wall robots
+        flags[path_m] = nxt.get(K.GSF_STATIC)[0, 0]
+        if path_m is not None:
+            assert find_perception(env).perceiver.last_narrow[0, 0]
+    assert not flags[None].any() and flags[1.0].all()
+
+
+def test_a_robot_without_progress_for_stall_steps_gets_the_static_cap_until_it_arrives():
+    """``static_d_safe_stall_steps``: robot 0 is held still 3 m from its goal next to a parked
+    robot. For the first T − 1 steps its parked neighbour is not static for the barrier (its goal
+    is farther than ``static_d_safe_range_m``); from step T on it is, and the detour plans for
+    radius + min(d_safe, ``static_d_safe_m``). Robot 1, driven towards its goal, never stalls."""
+    robots = [{"start": [2.0, 5.0, 0.0], "goal": [5.0, 5.0], "footprint": _square(0.2)},
+              {"start": [2.0, 2.0, 0.0], "goal": [8.0, 2.0], "footprint": _square(0.2)},
+              {"start": [2.0, 5.6, 0.0], "goal": [2.0, 5.6], "footprint": _square(0.2)}]
+    steps = 6
+    f = Formulation(static_d_safe_m=0.08, static_d_safe_range_m=1.0,
+                    static_d_safe_stall_steps=steps, static_d_safe_stall_m=0.25,
+                    sensing_range_m=None)
+    env = make_env("custom", robots=robots, formulation=f)
+    perceiver = find_perception(env).perceiver
+    radii = []
+    aim = perceiver.detour.aim
+    perceiver.detour.aim = lambda pos, goal, radius, *a, **k: (radii.append(radius.copy()),
+                                                               aim(pos, goal, radius, *a, **k))[1]
+    td = env.reset()
+    flags = []
+    for t in range(steps + 3):
+        td.set(("agents", "action"), torch.tensor([[[0.0, 0.0], [0.5, 0.0], [0.0, 0.0]]]))
+        td = env.step(td)["next"]
+        nbr = td.get(K.GSF_NEIGHBOR)[0, 0]
+        flags.append(bool(td.get(K.GSF_STATIC)[0, 0][nbr == 2].all()))
+    # The reset's observation sets its best distance; the T-th step after it stalls it.
+    assert flags == [False] * (steps - 1) + [True] * 4
+    assert perceiver.stalled[0].tolist() == [True, False, False]
+    r0 = float(torch.tensor(_square(0.2)).norm(dim=-1).max())
+    d_safe = float(perceiver.params[0, 0, 2])
+    assert d_safe > 0.08
+    assert radii[0][0, 0] == pytest.approx(r0 + d_safe) and radii[-1][0, 0] == pytest.approx(r0 + 0.08)
+    assert radii[-1][0, 1] == pytest.approx(r0 + d_safe)
+    perceiver.reset_worlds([0])
+    assert not perceiver.stalled.any()
+    with pytest.raises(ValueError, match="static_d_safe_stall_steps=-1"):
+        Formulation(static_d_safe_stall_steps=-1)
+    with pytest.raises(ValueError, match="need static_d_safe_m"):
+        Formulation(static_d_safe_stall_steps=5, static_d_safe_m=None)

@@ -80,6 +80,11 @@ class ParkedDetour:
             than this from the one its path was planned for [m] (0 = on every change).
         keep_path: keep a robot's path when the static set grows but no cell of the path from
             the robot's cell has come within its clearance (``_still_shortest``).
+        contact_penalty: cost factor of the cells where a robot's circumscribed disc would
+            touch the static set (clearance below its radius; ``aim``'s ``disc``), instead of
+            ``penalty`` (None = off: those cells cost ``penalty`` like the rest of the margin).
+        narrow_m: record in ``narrow`` which robots' paths, from their own cell and over the next
+            ``narrow_m`` of grid steps, pass a cell closer than their needed clearance (0 = off).
         commit_m: a detouring robot within this distance [m] of a cell of the path it was
             aimed along at its last step, and in sight of that cell, follows the path on from
             the nearest such cell instead of the shortest path from its own cell, so that a
@@ -87,6 +92,8 @@ class ParkedDetour:
             obstacle each time it crosses where the two sides cost the same (0 = off).
 
     Attributes:
+        narrow: (B, N) bool, after ``aim``: the detouring robots whose path ahead is narrower than
+            their needed clearance (``narrow_m``; False for the others and in worlds not planned).
         searches, kept: how many Dijkstra searches ran, and how many re-plans ``keep_path``
             skipped, since construction (for benchmarks).
     """
@@ -94,11 +101,20 @@ class ParkedDetour:
     def __init__(self, num_envs: int, n_robots: int, extent_m: tuple[float, float] = (-1.0, 11.0),
                  cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
                  lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0,
-                 keep_path: bool = False, commit_m: float = 0.0):
+                 keep_path: bool = False, commit_m: float = 0.0,
+                 contact_penalty: float | None = None, narrow_m: float = 0.0):
         if not cell_m > 0:
             raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
         if not extent_m[1] - extent_m[0] > 2 * cell_m:
             raise ValueError(f"ParkedDetour: extent_m={extent_m} must span more than two cells")
+        if contact_penalty is not None and not contact_penalty >= penalty:
+            raise ValueError(f"ParkedDetour: contact_penalty={contact_penalty} must be None (off) "
+                             f"or >= penalty={penalty}")
+        self.contact_penalty = None if contact_penalty is None else float(contact_penalty)
+        if not narrow_m >= 0:
+            raise ValueError(f"ParkedDetour: narrow_m={narrow_m} must be >= 0 (0 = off)")
+        self.narrow_steps = int(np.ceil(narrow_m / cell_m - 1e-9))
+        self.narrow = np.zeros((num_envs, n_robots), dtype=bool)
         if margin_m < 0 or penalty < 1 or lookahead_m <= 0:
             raise ValueError(f"ParkedDetour: margin_m={margin_m} must be >= 0, penalty={penalty} "
                              f">= 1 and lookahead_m={lookahead_m} > 0")
@@ -215,21 +231,30 @@ class ParkedDetour:
         sq = maps[0] if len(maps) == 1 else np.minimum.reduce(maps)
         return np.maximum(np.sqrt(sq.astype(np.float64)) * self.cell - 0.5 * self.cell, 0.0)
 
-    def _costs(self, bi: int, known: bytes, thr: float) -> np.ndarray:
+    def _factor(self, clear: np.ndarray, thr: float, contact: float | None) -> np.ndarray:
+        """Cost factor of cells of clearance ``clear``: ``penalty`` closer than ``thr``,
+        ``contact_penalty`` closer than ``contact`` (the robot's disc would touch; None = no such
+        tier), else 1."""
+        cost = np.where(clear < thr, self.penalty, 1.0)
+        if contact is not None:
+            cost = np.where(clear < contact, self.contact_penalty, cost)
+        return cost
+
+    def _costs(self, bi: int, known: bytes, thr: float, contact: float | None = None) -> np.ndarray:
         """(size²,) cost factor of every cell of world ``bi`` round the stopped set ``known`` for
-        clearance ``thr``: ``penalty`` closer than ``thr``, else 1 (cached while that set is in
-        use; robots that know the same set and need the same clearance share it). An edge of the
-        grid graph costs its length × the mean of its two cells' factors."""
-        key = (bi, "graph", known, round(thr, 6))
+        clearance ``thr`` (``_factor``; cached while that set is in use; robots that know the
+        same set and need the same clearances share it). An edge of the grid graph costs its
+        length × the mean of its two cells' factors."""
+        key = (bi, "graph", known, round(thr, 6)) + (() if contact is None else (round(contact, 6),))
         cached = self._fields.get(key)
         if cached is not None:
             return cached[1]
-        cost = np.where(self._clears[bi][known] < thr, self.penalty, 1.0).ravel()
+        cost = self._factor(self._clears[bi][known], thr, contact).ravel()
         self._fields[key] = (known, cost)
         return cost
 
     def _field(self, bi: int, i: int, known: bytes, goal: np.ndarray, thr: float,
-               start: np.ndarray) -> GridSearch:
+               start: np.ndarray, contact: float | None = None) -> GridSearch:
         """The Dijkstra search rooted at ``goal``'s cell that gives the robot at ``start`` its
         path: its ``pred`` holds the predecessor of every settled cell on its shortest path to
         the goal (−9999 at the goal), and ``start``'s cell is settled when it is within reach.
@@ -247,32 +272,33 @@ class ParkedDetour:
         """
         key = (bi, i)
         cached = self._fields.get(key)
-        tag = (known, tuple(goal.round(6)), round(thr, 6))
+        tag = (known, tuple(goal.round(6)), round(thr, 6),
+               None if contact is None else round(contact, 6))
         clear = self._clears[bi][known]
         si, sj = self._cells(start)
         gi, gj = self._cells(goal)
         s_node, g_node = si * self.size + sj, gi * self.size + gj
-        if (cached is not None and cached[0][:2] == tag[:2]
+        if (cached is not None and cached[0][:2] == tag[:2] and cached[0][3] == tag[3]
                 and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9):
             if cached[1].reaches(s_node):
                 return cached[1]
             if cached[3] < cached[2]:  # searched to the previous path only: on to the line
-                search = self._search(bi, known, cached[0][2], g_node, cached[2])
+                search = self._search(bi, known, cached[0][2], g_node, cached[2], contact)
                 self._fields[key] = (cached[0], search, cached[2], cached[2], clear)
                 if search.reaches(s_node):
                     return search
         elif (self.keep_path and cached is not None and cached[0][1] == tag[1]
-              and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
+              and cached[0][3] == tag[3] and abs(cached[0][2] - tag[2]) <= self.replan_m + 1e-9
               and self._still_shortest(cached, clear, s_node, g_node)):
             self.kept += 1
             return cached[1]
-        line = self._line_cost(clear, thr, (si, sj), (gi, gj))
+        line = self._line_cost(clear, thr, (si, sj), (gi, gj), contact)
         limit = line
         previous = cached
         if previous is not None and previous[0][1] == tag[1]:
-            cost = self._path_cost(previous[1], clear, thr, s_node, g_node)
+            cost = self._path_cost(previous[1], clear, thr, s_node, g_node, contact)
             limit = min(line, cost * (1 + _SLACK) + _SLACK)
-        search = self._search(bi, known, thr, g_node, limit)
+        search = self._search(bi, known, thr, g_node, limit, contact)
         search.reaches(s_node)  # settles the robot's cell: its path is final
         self._fields[key] = (tag, search, line, limit, clear)
         return search
@@ -291,9 +317,10 @@ class ParkedDetour:
         cells = self._trace(search, s_node, g_node)
         if cells is None:
             return False
-        thr = tag[2]
+        thr, contact = tag[2], tag[3]
         ci, cj = cells // self.size, cells % self.size
-        return not ((clear[ci, cj] < thr) & (clear0[ci, cj] >= thr)).any()
+        return not (self._factor(clear[ci, cj], thr, contact)
+                    != self._factor(clear0[ci, cj], thr, contact)).any()
 
     @staticmethod
     def _trace(search: GridSearch, s_node: int, g_node: int) -> np.ndarray | None:
@@ -310,14 +337,17 @@ class ParkedDetour:
             nodes.append(node)
         return np.array(nodes)
 
-    def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float) -> GridSearch:
-        """Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr``, rooted at
-        ``g_node`` and stopped at cost ``limit`` (not run yet: it runs as far as it is asked)."""
+    def _search(self, bi: int, known: bytes, thr: float, g_node: int, limit: float,
+                contact: float | None = None) -> GridSearch:
+        """Dijkstra on world ``bi``'s grid graph round ``known`` for clearance ``thr`` (and
+        ``contact``), rooted at ``g_node`` and stopped at cost ``limit`` (not run yet: it runs
+        as far as it is asked)."""
         self.searches += 1
-        return GridSearch(self._grid, self._costs(bi, known, thr), g_node,
-                          limit * (1 + 1e-9) + 1e-9, cost_bounds=(1.0, self.penalty))
+        top = self.penalty if contact is None else self.contact_penalty
+        return GridSearch(self._grid, self._costs(bi, known, thr, contact), g_node,
+                          limit * (1 + 1e-9) + 1e-9, cost_bounds=(1.0, top))
 
-    def _line_cost(self, clear: np.ndarray, thr: float, a, b) -> float:
+    def _line_cost(self, clear: np.ndarray, thr: float, a, b, contact: float | None = None) -> float:
         """Cost, in the grid graph for clearance ``thr``, of the 8-connected grid line from cell
         ``a`` to cell ``b`` (cells with ``clear`` < ``thr`` cost ``penalty``): a bound on the
         shortest path."""
@@ -327,21 +357,22 @@ class ParkedDetour:
         t = np.arange(n + 1) / n
         ci = np.rint(a[0] + t * (b[0] - a[0])).astype(np.int64)
         cj = np.rint(a[1] + t * (b[1] - a[1])).astype(np.int64)
-        return self._chain_cost(clear, thr, ci, cj)
+        return self._chain_cost(clear, thr, ci, cj, contact)
 
     def _path_cost(self, search: GridSearch, clear: np.ndarray, thr: float, s_node: int,
-                   g_node: int) -> float:
+                   g_node: int, contact: float | None = None) -> float:
         """Cost, in the grid graph for clearance ``thr`` over ``clear``, of the path ``search``
         gives from ``s_node`` to ``g_node`` (inf if it gives none)."""
         cells = self._trace(search, s_node, g_node)
         if cells is None:
             return math.inf
-        return self._chain_cost(clear, thr, cells // self.size, cells % self.size)
+        return self._chain_cost(clear, thr, cells // self.size, cells % self.size, contact)
 
-    def _chain_cost(self, clear: np.ndarray, thr: float, ci: np.ndarray, cj: np.ndarray) -> float:
+    def _chain_cost(self, clear: np.ndarray, thr: float, ci: np.ndarray, cj: np.ndarray,
+                    contact: float | None = None) -> float:
         """Cost of the chain of adjacent cells (ci, cj), with the grid graph's edge weights:
-        length × the mean of the two cells' costs (``penalty`` below ``thr``, else 1)."""
-        cost = np.where(clear[ci, cj] < thr, self.penalty, 1.0)
+        length × the mean of the two cells' costs (``_factor``)."""
+        cost = self._factor(clear[ci, cj], thr, contact)
         step = np.hypot(np.diff(ci), np.diff(cj)) * self.cell
         return float((step * 0.5 * (cost[:-1] + cost[1:])).sum())
 
@@ -378,7 +409,8 @@ class ParkedDetour:
     # ------------------------------------------------------------------ aim points
     def aim(self, pos: np.ndarray, goal: np.ndarray, radius: np.ndarray, active: np.ndarray,
             stopped: np.ndarray, robot_vertices: np.ndarray, obstacle_polys=None, line_start=None,
-            worlds=None, known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            worlds=None, known: np.ndarray | None = None,
+            disc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Aim points for the reference.
 
         Args:
@@ -393,7 +425,8 @@ class ParkedDetour:
             when that line is; worlds: indices of the worlds to plan (default all; the others
             get the plain goal); known: (B, N, N) bool, the robots each robot knows of (it has
             sensed them, SPEC §9): robot i plans round the stopped robots it knows only
-            (default: every stopped robot of its world).
+            (default: every stopped robot of its world); disc: (B, N) each robot's
+            circumscribed radius [m], for ``contact_penalty`` (needed when that is set).
 
         Returns:
             aim (B, N, 2) [m] (the goal where no detour is needed), target (B, N, 2) the goal the
@@ -402,6 +435,7 @@ class ParkedDetour:
         """
         aim, target = goal.copy(), goal.copy()
         used = np.zeros(active.shape, dtype=bool)
+        self.narrow[list(range(self.b)) if worlds is None else list(worlds)] = False
         if self.commit_m > 0:
             # Only the robots that detour at this step keep a path; ``_committed`` reads the
             # last step's.
@@ -437,8 +471,12 @@ class ParkedDetour:
                     clears[key] = self._clearance(bi, mask, robot_vertices[bi], obst)
                 if np.isfinite(clears[key]).any():
                     jobs.append((bi, key, idx))
+        if self.contact_penalty is not None and disc is None:
+            raise ValueError("ParkedDetour.aim: contact_penalty is set, so disc (B, N), each "
+                             "robot's circumscribed radius [m], is needed")
         if jobs:
-            self._aim_jobs(jobs, pos, goal, radius, line_start, aim, target, used)
+            self._aim_jobs(jobs, pos, goal, radius, line_start, aim, target, used,
+                           None if self.contact_penalty is None else disc)
         return aim, target, used
 
     def _near_static(self, pos, goal, radius, active, stopped, robot_vertices, obstacle_polys,
@@ -500,7 +538,8 @@ class ParkedDetour:
         self._odiscs = (obstacle_polys, *out)
         return out
 
-    def _aim_jobs(self, jobs, pos, goal, radius, line_start, aim, target, used) -> None:
+    def _aim_jobs(self, jobs, pos, goal, radius, line_start, aim, target, used,
+                  disc=None) -> None:
         """``aim`` for the robots of every job (world ``bi``, stopped set ``key``, robots
         ``idx``), each robot on its own world's map of that set (writes ``aim``, ``target`` and
         ``used`` in place). The sight checks of all jobs go through one ``_blocked`` call per
@@ -532,7 +571,13 @@ class ParkedDetour:
         es = np.nonzero(blocked)[0]
         if not es.size:
             return
-        fields = [self._field(bis[e], ids[e], keys[e], goals[e], float(thr[e]), ps[e]) for e in es]
+        # The contact tier's threshold, rounded down to half a cell: only cells where the disc
+        # surely touches (up to the map's own rounding) cost ``contact_penalty``.
+        contact = (None if disc is None else
+                   half * np.floor(disc[bis[es], ids[es]] / half + 1e-9))
+        fields = [self._field(bis[e], ids[e], keys[e], goals[e], float(thr[e]), ps[e],
+                              None if contact is None else float(contact[k]))
+                  for k, e in enumerate(es)]
         aim[bis[es], ids[es]] = self._aim_many(fields, maps, ps[es], goals[es], thr[es], which[es],
                                                robots=(bis[es], ids[es]))
         used[bis[es], ids[es]] = True
@@ -616,6 +661,14 @@ class ParkedDetour:
             lengths += alive
             if not alive.any():
                 break
+        if self.narrow_steps > 0 and robots is not None:
+            # The robot's own cell and the next ``narrow_steps`` cells of its path.
+            own = ci * self.size + cj
+            for e in range(e_all):
+                cells = np.r_[own[e], nodes[e, :min(int(lengths[e]), self.narrow_steps)]]
+                m = clear if which is None else clear[which[e]]
+                self.narrow[int(robots[0][e]), int(robots[1][e])] = bool(
+                    (m.ravel()[cells] < thrs[e]).any())
         if self.commit_m > 0 and robots is not None:
             start = ci * self.size + cj
             for e in range(e_all):

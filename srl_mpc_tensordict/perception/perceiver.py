@@ -93,6 +93,7 @@ class Perceiver:
         formulation = formulation or Formulation()
         # Each part reads only its own options (``Formulation.stage``).
         self.options = f = formulation.stage("perception")
+        self.static_cap_m = formulation.static_d_safe_m  # the QP's clearance from static objects
         self.reference_options = formulation.stage("reference")
         self.detour_options = d = formulation.stage("detour")
         self.limits = limits or RobotLimits()
@@ -111,11 +112,19 @@ class Perceiver:
                                     lookahead_m=d.detour_lookahead_m,
                                     goal_shift_m=d.detour_goal_shift_m, replan_m=d.detour_replan_m,
                                     keep_path=d.detour_keep_path, commit_m=d.detour_commit_m,
-                                    penalty=d.detour_penalty)
+                                    penalty=d.detour_penalty,
+                                    contact_penalty=d.detour_contact_penalty,
+                                    narrow_m=d.static_d_safe_path_m or 0.0)
                        if d.detour else None)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
         self.last_gsf = self.last_detour = None
+        self.last_narrow = np.zeros((b, n), dtype=bool)  # ``ParkedDetour.narrow`` of the last call
+        # ``static_d_safe_stall_steps``: each robot's best distance to its goal [m], the steps
+        # since it last improved by ``static_d_safe_stall_m``, and whether it is stalled.
+        self.best_goal_m = torch.full((b, n), math.inf, dtype=f64)
+        self.since_progress = torch.zeros(b, n, dtype=torch.int64)
+        self.stalled = torch.zeros(b, n, dtype=torch.bool)
 
     # ------------------------------------------------------------------ memory
     def reset_worlds(self, worlds) -> None:
@@ -124,6 +133,7 @@ class Perceiver:
             self.plan_valid[bi] = False
             self.seen[bi] = False
             self.params[bi] = torch.tensor(self.param_space.initial, dtype=torch.float64)
+            self._reset_stall(bi)
             if self.detour is not None:
                 self.detour.reset([bi])
 
@@ -134,6 +144,27 @@ class Perceiver:
         self.seen[bi, i] = False
         self.seen[bi, :, i] = False
         self.params[bi, i] = torch.tensor(self.param_space.initial, dtype=torch.float64)
+        self._reset_stall(bi, i)
+
+    def _reset_stall(self, bi, i=slice(None)) -> None:
+        self.best_goal_m[bi, i] = math.inf
+        self.since_progress[bi, i] = 0
+        self.stalled[bi, i] = False
+
+    def update_stall(self, sc: Scene, worlds: torch.Tensor | None = None) -> torch.Tensor:
+        """``static_d_safe_stall_steps``: count each active robot's steps without
+        ``static_d_safe_stall_m`` of progress towards its goal; a robot whose count reaches the
+        limit stays stalled until it (or its world) is redrawn. Returns ``stalled`` (B, N) bool.
+        ``worlds`` ((B,) bool): update those worlds only (partial training resets)."""
+        f = self.options
+        d = (sc.state[..., :2] - sc.goal).norm(dim=-1)
+        better = d < self.best_goal_m - f.static_d_safe_stall_m
+        live = ~sc.stopped if worlds is None else ~sc.stopped & worlds[:, None]
+        self.best_goal_m = torch.where(live & better, d, self.best_goal_m)
+        self.since_progress = torch.where(live, torch.where(better, 0, self.since_progress + 1),
+                                          self.since_progress)
+        self.stalled |= live & (self.since_progress >= f.static_d_safe_stall_steps)
+        return self.stalled
 
     def reset_detour(self, worlds) -> None:
         if self.detour is not None:
@@ -279,17 +310,24 @@ class Perceiver:
         stopped = sc.stopped
         pos = sc.state[..., :2]
         known = None if self.detour_options.sensing_range_m is None else self.seen.numpy()
+        d_safe = self.params[..., 2]
+        if self.options.static_d_safe_stall_steps:  # a stalled robot plans for its static cap
+            d_safe = torch.where(self.stalled, d_safe.clamp(max=self.static_cap_m), d_safe)
         aim, target, used = self.detour.aim(
             pos.numpy(), sc.goal.numpy(),
-            (sc.footprint.norm(dim=-1).amax(-1) + self.params[..., 2]).numpy(),
+            (sc.footprint.norm(dim=-1).amax(-1) + d_safe).numpy(),
             (~stopped).numpy(), stopped.numpy(), world_v.numpy(), sc.obstacle_geoms,
             None if line_start is None else line_start.numpy(),
-            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist(), known=known)
+            worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist(), known=known,
+            disc=sc.footprint.norm(dim=-1).amax(-1).numpy())
         if worlds is not None:
             keep = ~worlds.numpy()
             last_aim, last_target, last_used = self.last_detour
             aim[keep], target[keep], used[keep] = last_aim[keep], last_target[keep], last_used[keep]
-        self.last_detour = (aim, target, used)
+        narrow = self.detour.narrow.copy()
+        if worlds is not None:
+            narrow[keep] = self.last_narrow[keep]
+        self.last_detour, self.last_narrow = (aim, target, used), narrow
         to_aim = torch.as_tensor(aim) - pos
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
                 torch.as_tensor(target))
@@ -365,6 +403,8 @@ class Perceiver:
             world_v = to_world(sc.footprint, sc.state)
         nom_s, nom_u = self.nominal(sc)
         self.sense(sc)
+        if f.static_d_safe_stall_steps:
+            self.update_stall(sc, worlds)
         robot_world = to_world(sc.footprint[:, :, None], nom_s)
         if gsf_fn is not None:
             gsf = gsf_fn(robot_world, nom_s, ~sc.stopped)
@@ -376,6 +416,11 @@ class Perceiver:
         if f.static_d_safe_range_m is not None:
             # With a range, only robots that near their goals see their static neighbours so.
             near = (sc.state[..., :2] - sc.goal).norm(dim=-1) < f.static_d_safe_range_m
+            if f.static_d_safe_path_m is not None and self.detour is not None:
+                # ... and robots whose detour path ahead takes a gap narrower than they plan for
+                near = near | torch.as_tensor(self.last_narrow)
+            if f.static_d_safe_stall_steps:
+                near = near | self.stalled
             static = static & near[..., None]
         f32 = lambda x: x.to(torch.float32)
         obs_gsf = torch.cat([gsf.direction.permute(0, 1, 4, 2, 3), gsf.distance[:, :, None]], 2)
