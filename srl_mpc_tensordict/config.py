@@ -149,6 +149,10 @@ class Formulation:
             min(d_safe, ``static_d_safe_m``) (0 = off). Only robots that would otherwise stay where
             they are get the narrower clearance; the others keep the default's behaviour.
         static_d_safe_stall_m: the progress [m] that resets a robot's stall count.
+        static_rho_scale: the barriers against neighbours flagged static (the ones
+            ``static_d_safe_m`` applies to) penalise their slack by ρ_obs × this (> 0; 1 = the
+            same ρ as every barrier). Above 1 a robot held off a parked robot by the smaller
+            clearance keeps it, instead of being pulled on into it by its reference.
 
     Behind the MPC:
         guard: a robot keeps its MPC command only if, going on and then braking, it stays
@@ -241,6 +245,7 @@ class Formulation:
     static_d_safe_path_m: float | None = _option(None, ("perception", "detour"))
     static_d_safe_stall_steps: int = _option(0, ("perception",))
     static_d_safe_stall_m: float = _option(0.25, ("perception",))
+    static_rho_scale: float = _option(1.0, ("qp",))
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
@@ -293,6 +298,9 @@ class Formulation:
             if value is not None and not value >= 0:
                 allowed = "None (off) or >= 0" if name in optional else ">= 0"
                 raise ValueError(f"Formulation: {name}={value} must be {allowed}")
+        if not self.static_rho_scale > 0:
+            raise ValueError(f"Formulation: static_rho_scale={self.static_rho_scale} must be > 0 "
+                             "(1 = the same slack penalty as every barrier)")
         if not (self.static_d_safe_stall_steps >= 0 and self.static_d_safe_stall_m > 0):
             raise ValueError(f"Formulation: static_d_safe_stall_steps="
                              f"{self.static_d_safe_stall_steps} must be >= 0 (0 = off) and "

@@ -524,6 +524,32 @@ def test_static_d_safe_caps_the_margin_of_static_neighbours_only():
         Formulation(static_d_safe_m=-0.1)
 
 
+def test_static_rho_scale_is_rho_obs_times_it_for_static_neighbours_only():
+    """``static_rho_scale``: the barrier of a static neighbour penalises its slack by ρ_obs ×
+    the scale. Oracle: the module with ρ_obs itself scaled (every neighbour static) or unscaled
+    (none static). d_safe 0.6 m keeps slacks active, so ρ shapes the plans."""
+    scale, rho = 10.0, Formulation().rho_obs
+    f = Formulation(static_d_safe_m=1.0, static_d_safe_range_m=None, static_rho_scale=scale)
+    td = random_instances(12, seed=11, formulation=f)
+    td.set(keys.MPC_PARAMS, torch.tensor([0.5, 2.0, 0.6], dtype=torch.float64).expand(12, 3).clone())
+    K = td.get(keys.GSF_NEIGHBOR).shape[-1]
+    mod = _module("clarabel", f)
+    stiff = _module("clarabel", Formulation(static_d_safe_m=1.0, static_d_safe_range_m=None,
+                                            rho_obs=rho * scale))
+    soft = _module("clarabel", Formulation(static_d_safe_m=1.0, static_d_safe_range_m=None))
+    plans = {}
+    for flag in (True, False):
+        t = td.clone()
+        t.set(keys.GSF_STATIC, torch.full((12, K), flag))
+        with torch.no_grad():
+            plans[flag] = mod(t.clone()).get(keys.PLAN_CONTROLS)
+            expect = (stiff if flag else soft)(t.clone()).get(keys.PLAN_CONTROLS)
+        torch.testing.assert_close(plans[flag], expect, atol=1e-5, rtol=0)
+    assert (plans[True] - plans[False]).abs().max() > 1e-3  # the scale changes plans here
+    with pytest.raises(ValueError, match="static_rho_scale=0"):
+        Formulation(static_rho_scale=0.0)
+
+
 def test_env_flags_stopped_neighbours_as_static():
     env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5,
                    formulation=Formulation(static_d_safe_range_m=None))

@@ -546,6 +546,10 @@ class SRLMPCModule(TensorDictModuleBase):
                 h = hocbf_residual(H_const, f.gamma, f.hocbf_horizon)
             else:
                 G, h = H_lin, H_const
+            if f.static_d_safe_m is not None and f.static_rho_scale != 1.0:
+                # A row scaled by √s needs a √s times larger slack: its penalty is ρ·s, with
+                # the QP's structure (and its DPP parameters) unchanged.
+                valid = valid * torch.where(x.static[:, :J], math.sqrt(f.static_rho_scale), 1.0)
             # A padding neighbour gets G = 0, h = 0: its slack is 0 and it adds nothing.
             G = G * valid[:, :, None, None]
             h = h * valid[:, :, None]
