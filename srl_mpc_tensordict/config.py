@@ -149,6 +149,9 @@ class Formulation:
             min(d_safe, ``static_d_safe_m``) (0 = off). Only robots that would otherwise stay where
             they are get the narrower clearance; the others keep the default's behaviour.
         static_d_safe_stall_m: the progress [m] that resets a robot's stall count.
+        detour_static_cap: the detour plans for radius + min(d_safe, ``static_d_safe_m``) where
+            the barrier keeps that from static objects (within ``static_d_safe_range_m`` of the
+            goal), instead of radius + d_safe everywhere (False).
         static_rho_scale: the barriers against neighbours flagged static (the ones
             ``static_d_safe_m`` applies to) penalise their slack by ρ_obs × this (> 0; 1 = the
             same ρ as every barrier). Above 1 a robot held off a parked robot by the smaller
@@ -246,6 +249,7 @@ class Formulation:
     static_d_safe_stall_steps: int = _option(0, ("perception",))
     static_d_safe_stall_m: float = _option(0.25, ("perception",))
     static_rho_scale: float = _option(1.0, ("qp",))
+    detour_static_cap: bool = _option(False, ("detour",))
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))

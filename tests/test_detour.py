@@ -784,3 +784,26 @@ def test_a_robot_without_progress_for_stall_steps_gets_the_static_cap_until_it_a
         Formulation(static_d_safe_stall_steps=-1)
     with pytest.raises(ValueError, match="need static_d_safe_m"):
         Formulation(static_d_safe_stall_steps=5, static_d_safe_m=None)
+
+
+def test_detour_static_cap_plans_for_the_barriers_clearance_within_its_range():
+    """``detour_static_cap``: a robot within ``static_d_safe_range_m`` of its goal plans for
+    radius + min(d_safe, ``static_d_safe_m``), the clearance its barrier keeps from parked
+    robots there; a robot farther away, and every robot without the option, for radius + d_safe."""
+    robots = [{"start": [2.0, 5.0, 0.0], "goal": [2.8, 5.0], "footprint": _square(0.2)},
+              {"start": [2.0, 2.0, 0.0], "goal": [8.0, 2.0], "footprint": _square(0.2)},
+              {"start": [5.0, 8.0, 0.0], "goal": [5.0, 8.0], "footprint": _square(0.2)}]
+    r0 = float(torch.tensor(_square(0.2)).norm(dim=-1).max())
+    for on in (False, True):
+        f = Formulation(static_d_safe_m=0.08, static_d_safe_range_m=1.0, detour_static_cap=on)
+        env = make_env("custom", robots=robots, formulation=f)
+        perceiver = find_perception(env).perceiver
+        radii = []
+        aim = perceiver.detour.aim
+        perceiver.detour.aim = lambda pos, goal, radius, *a, **k: (radii.append(radius.copy()),
+                                                                   aim(pos, goal, radius, *a, **k))[1]
+        env.reset()
+        d_safe = float(perceiver.params[0, 0, 2])
+        assert d_safe > 0.08
+        assert radii[-1][0, 1] == pytest.approx(r0 + d_safe)  # 6 m from its goal
+        assert radii[-1][0, 0] == pytest.approx(r0 + (0.08 if on else d_safe))  # 0.8 m from it

@@ -311,8 +311,16 @@ class Perceiver:
         pos = sc.state[..., :2]
         known = None if self.detour_options.sensing_range_m is None else self.seen.numpy()
         d_safe = self.params[..., 2]
+        capped = torch.zeros_like(sc.stopped)
         if self.options.static_d_safe_stall_steps:  # a stalled robot plans for its static cap
-            d_safe = torch.where(self.stalled, d_safe.clamp(max=self.static_cap_m), d_safe)
+            capped = capped | self.stalled
+        if self.detour_options.detour_static_cap and self.static_cap_m is not None:
+            # ... and so does a robot within the cap's range of its goal (everywhere without one)
+            rng = self.options.static_d_safe_range_m
+            capped = capped | (torch.ones_like(capped) if rng is None else
+                               (sc.state[..., :2] - sc.goal).norm(dim=-1) < rng)
+        if self.static_cap_m is not None:
+            d_safe = torch.where(capped, d_safe.clamp(max=self.static_cap_m), d_safe)
         aim, target, used = self.detour.aim(
             pos.numpy(), sc.goal.numpy(),
             (sc.footprint.norm(dim=-1).amax(-1) + d_safe).numpy(),
