@@ -149,6 +149,10 @@ class Formulation:
             min(d_safe, ``static_d_safe_m``) (0 = off). Only robots that would otherwise stay where
             they are get the narrower clearance; the others keep the default's behaviour.
         static_d_safe_stall_m: the progress [m] that resets a robot's stall count.
+        detour_route_slack: a detouring robot keeps the route it was aimed along while that route,
+            re-costed on the current map, costs at most (1 + this) × the shortest path's (plus
+            0.5 m), instead of switching to each new shortest path (0 = off; ``ParkedDetour``'s
+            ``route_slack``).
         detour_static_cap: the detour plans for radius + min(d_safe, ``static_d_safe_m``) where
             the barrier keeps that from static objects (within ``static_d_safe_range_m`` of the
             goal), instead of radius + d_safe everywhere (False).
@@ -250,6 +254,7 @@ class Formulation:
     static_d_safe_stall_m: float = _option(0.25, ("perception",))
     static_rho_scale: float = _option(1.0, ("qp",))
     detour_static_cap: bool = _option(False, ("detour",))
+    detour_route_slack: float = _option(0.0, ("detour",))
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
@@ -297,6 +302,7 @@ class Formulation:
         for name in ("rho_obs", "w_theta", "omega_weight_scale", "ref_taper_m", "lin_speed_floor_mps",
                      "guard_noise_k",
                      "detour_margin_m", "detour_goal_shift_m", "detour_replan_m", "detour_commit_m",
+                     "detour_route_slack",
                      "guard_margin_m", *optional):
             value = getattr(self, name)
             if value is not None and not value >= 0:

@@ -807,3 +807,48 @@ def test_detour_static_cap_plans_for_the_barriers_clearance_within_its_range():
         assert d_safe > 0.08
         assert radii[-1][0, 1] == pytest.approx(r0 + d_safe)  # 6 m from its goal
         assert radii[-1][0, 0] == pytest.approx(r0 + (0.08 if on else d_safe))  # 0.8 m from it
+
+
+def test_route_slack_keeps_a_route_that_a_new_parked_robot_makes_a_little_longer():
+    """``route_slack``: robot 0 heads past ``_wall_world``'s wall, whose two ends tie, and takes
+    the way above it. Then a robot parks just above the wall's top end, inside the clearance
+    the way above plans for, so that way now costs more than the way below. Without slack the
+    robot turns to the way below; with it, it keeps the way above, and its line to the kept aim
+    point keeps clear of the wall and the new robot (shapely)."""
+    wall = _wall_world()
+    # 0.3 m from the way above at the wall's top end: inside its clearance, off its disc.
+    extra = _boxes([(5.0, 7.65)], half=0.2)[0]
+    n = len(wall) + 2
+    shapes = _vertices(wall + [extra])
+    pos = np.zeros((1, n, 2))
+    pos[0, 0] = (3.0, 5.2)
+    pos[0, -1] = (9.5, 9.5)
+    goal = pos.copy()
+    goal[0, 0] = (8.0, 5.0)
+    before = np.array([[False] + [True] * len(wall) + [False]])
+    after = before.copy()
+    after[0, -1] = True
+    aims = {}
+    for slack in (0.0, 1.0):
+        planner = ParkedDetour(1, n, margin_m=MARGIN, penalty=3.0, route_slack=slack)
+        first, _, used = planner.aim(pos, goal, np.full((1, n), RADIUS), ~before, before, shapes)
+        assert used[0, 0] and first[0, 0, 1] > 6.0  # above the wall
+        aims[slack], _, _ = planner.aim(pos, goal, np.full((1, n), RADIUS), ~after, after, shapes)
+    assert aims[0.0][0, 0, 1] < 4.0  # the new shortest way, below
+    assert aims[1.0][0, 0, 1] > 6.0  # kept: above
+    line = shapely.LineString([pos[0, 0], aims[1.0][0, 0]])
+    assert line.distance(shapely.union_all(wall + [extra])) > 0
+    # Far from the old route (more than 0.5 m), the robot takes the shortest way again.
+    planner = ParkedDetour(1, n, margin_m=MARGIN, penalty=3.0, route_slack=1.0)
+    planner.aim(pos, goal, np.full((1, n), RADIUS), ~before, before, shapes)
+    moved = pos.copy()
+    moved[0, 0] = (3.0, 4.0)
+    aim, _, _ = planner.aim(moved, goal, np.full((1, n), RADIUS), ~after, after, shapes)
+    assert aim[0, 0, 1] < 4.0
+    with pytest.raises(ValueError, match="route_slack=-1"):
+        ParkedDetour(1, 1, route_slack=-1.0)
+    with pytest.raises(ValueError, match="detour_route_slack=-1"):
+        Formulation(detour_route_slack=-1.0)
+    env = make_env("random_polygon", n_robots=3, num_envs=1, seed=1,
+                   formulation=Formulation(detour_route_slack=1.0))
+    assert find_perception(env).perceiver.detour.route_slack == 1.0

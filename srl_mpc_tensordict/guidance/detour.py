@@ -63,6 +63,10 @@ _MOVES = ((1, 0), (0, 1), (1, 1), (1, -1))
 # stops first (``ParkedDetour._field``).
 _SLACK = 0.2
 
+# ``route_slack``: how far [m] from its old route a robot may be to keep it, and the absolute
+# room [m] added to the relative slack.
+_ROUTE_REACH_M = 0.5
+
 
 class ParkedDetour:
     """Per-world grid planner round stopped robots and obstacle parts.
@@ -83,6 +87,11 @@ class ParkedDetour:
         contact_penalty: cost factor of the cells where a robot's circumscribed disc would
             touch the static set (clearance below its radius; ``aim``'s ``disc``), instead of
             ``penalty`` (None = off: those cells cost ``penalty`` like the rest of the margin).
+        route_slack: a detouring robot keeps the route it was aimed along at its last step while
+            that route, from its cell nearest the robot (within ``_ROUTE_REACH_M``) and re-costed
+            on the current map, costs at most (1 + route_slack) × the shortest path's cost +
+            ``_ROUTE_REACH_M``; it is then aimed along it, not along the shortest path, so that
+            its route does not change with every change of the map or of its cell (0 = off).
         narrow_m: record in ``narrow`` which robots' paths, from their own cell and over the next
             ``narrow_m`` of grid steps, pass a cell closer than their needed clearance (0 = off).
         commit_m: a detouring robot within this distance [m] of a cell of the path it was
@@ -102,7 +111,8 @@ class ParkedDetour:
                  cell_m: float = 0.1, margin_m: float = 0.1, penalty: float = 20.0,
                  lookahead_m: float = 3.0, goal_shift_m: float = 0.0, replan_m: float = 0.0,
                  keep_path: bool = False, commit_m: float = 0.0,
-                 contact_penalty: float | None = None, narrow_m: float = 0.0):
+                 contact_penalty: float | None = None, narrow_m: float = 0.0,
+                 route_slack: float = 0.0):
         if not cell_m > 0:
             raise ValueError(f"ParkedDetour: cell_m={cell_m} must be > 0")
         if not extent_m[1] - extent_m[0] > 2 * cell_m:
@@ -111,6 +121,9 @@ class ParkedDetour:
             raise ValueError(f"ParkedDetour: contact_penalty={contact_penalty} must be None (off) "
                              f"or >= penalty={penalty}")
         self.contact_penalty = None if contact_penalty is None else float(contact_penalty)
+        if not route_slack >= 0:
+            raise ValueError(f"ParkedDetour: route_slack={route_slack} must be >= 0 (0 = off)")
+        self.route_slack = float(route_slack)
         if not narrow_m >= 0:
             raise ValueError(f"ParkedDetour: narrow_m={narrow_m} must be >= 0 (0 = off)")
         self.narrow_steps = int(np.ceil(narrow_m / cell_m - 1e-9))
@@ -164,9 +177,12 @@ class ParkedDetour:
             self._sq: list[dict] = [{} for _ in range(self.b)]  # {object: squared distance map}
             self._fields: dict = {}
             self._paths: dict = {}  # {(world, robot): (L,) cells it was last aimed along}
+            self._routes: dict = {}  # {(world, robot): (goal cell, (L,) its whole route)}
         for bi in worlds:
             for k in [k for k in self._paths if k[0] == bi]:
                 del self._paths[k]
+            for k in [k for k in self._routes if k[0] == bi]:
+                del self._routes[k]
             self._clears[bi] = {}
             self._occ[bi] = {}
             self._sq[bi] = {}
@@ -705,4 +721,48 @@ class ParkedDetour:
                 pts = paths[a]
                 k = int(np.nonzero(f)[0].max()) if f.any() else min(len(pts), self._near) - 1
                 out[rows[a]] = pts[k]
+        if self.route_slack > 0 and robots is not None:
+            self._keep_routes(out, preds, clear, ps, gs, thrs, which, robots)
         return out
+
+    def _keep_routes(self, out, preds, clear, ps, gs, thrs, which, robots) -> None:
+        """``route_slack``: each robot's route is its old one, from the old route's cell nearest
+        to it, where that is within ``_ROUTE_REACH_M`` and costs at most (1 + route_slack) × its
+        shortest path's + ``_ROUTE_REACH_M`` (the distance to that cell included), else its
+        shortest path. A kept route re-aims the robot (``out``, in place) at the farthest of the
+        route's next ``lookahead_m`` of cells in sight. Each robot's route is remembered."""
+        steps = int(np.ceil(self.lookahead / self.cell))
+        for e in range(len(preds)):
+            key = (int(robots[0][e]), int(robots[1][e]))
+            m = clear if which is None else clear[which[e]]
+            thr = float(thrs[e])
+            si, sj = self._cells(ps[e])
+            gi, gj = self._cells(gs[e])
+            g_node = gi * self.size + gj
+            new = self._trace(preds[e], si * self.size + sj, g_node)
+            if new is None:
+                self._routes.pop(key, None)
+                continue
+            kept = None
+            old = self._routes.get(key)
+            if old is not None and old[0] == g_node and len(old[1]) > 1:
+                pts = self.lo + self.cell * np.stack([old[1] // self.size, old[1] % self.size], -1)
+                dist = np.linalg.norm(pts - ps[e], axis=-1)
+                k = int(np.argmin(dist))
+                rest = old[1][k:]
+                if dist[k] <= _ROUTE_REACH_M and len(rest) > 1:
+                    cost = dist[k] + self._chain_cost(m, thr, rest // self.size, rest % self.size)
+                    short = self._chain_cost(m, thr, new // self.size, new % self.size)
+                    if cost <= (1 + self.route_slack) * short + _ROUTE_REACH_M:
+                        kept = rest
+            self._routes[key] = (g_node, new if kept is None else kept)
+            if kept is None or np.array_equal(kept, new):
+                continue
+            head = kept[1:steps + 1]
+            pts = (self.lo + self.cell * np.stack([head // self.size, head % self.size], -1)
+                   ).astype(np.float64)
+            if head[-1] == g_node:
+                pts[-1] = gs[e]
+            free = ~self._blocked(m, ps[e], pts, np.full(len(pts), thr))
+            if free.any():
+                out[e] = pts[int(np.nonzero(free)[0].max())]

@@ -114,7 +114,8 @@ class Perceiver:
                                     keep_path=d.detour_keep_path, commit_m=d.detour_commit_m,
                                     penalty=d.detour_penalty,
                                     contact_penalty=d.detour_contact_penalty,
-                                    narrow_m=d.static_d_safe_path_m or 0.0)
+                                    narrow_m=d.static_d_safe_path_m or 0.0,
+                                    route_slack=d.detour_route_slack)
                        if d.detour else None)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
