@@ -745,6 +745,19 @@ def test_static_d_safe_path_m_flags_the_static_neighbours_of_a_robot_in_a_narrow
     assert not flags[None].any() and flags[1.0].all()
 
 
+def _record_radii(planner) -> list:
+    """Wrap ``planner.aim`` so that each call appends its ``radius`` array (B, N) to the list
+    returned: the clearance each robot plans for."""
+    radii, aim = [], planner.aim
+
+    def spy(pos, goal, radius, *args, **kwargs):
+        radii.append(radius.copy())
+        return aim(pos, goal, radius, *args, **kwargs)
+
+    planner.aim = spy
+    return radii
+
+
 def test_a_robot_without_progress_for_stall_steps_gets_the_static_cap_until_it_arrives():
     """``static_d_safe_stall_steps``: robot 0 is held still 3 m from its goal next to a parked
     robot. For the first T − 1 steps its parked neighbour is not static for the barrier (its goal
@@ -759,10 +772,7 @@ def test_a_robot_without_progress_for_stall_steps_gets_the_static_cap_until_it_a
                     sensing_range_m=None)
     env = make_env("custom", robots=robots, formulation=f)
     perceiver = find_perception(env).perceiver
-    radii = []
-    aim = perceiver.detour.aim
-    perceiver.detour.aim = lambda pos, goal, radius, *a, **k: (radii.append(radius.copy()),
-                                                               aim(pos, goal, radius, *a, **k))[1]
+    radii = _record_radii(perceiver.detour)
     td = env.reset()
     flags = []
     for t in range(steps + 3):
@@ -798,10 +808,7 @@ def test_detour_static_cap_plans_for_the_barriers_clearance_within_its_range():
         f = Formulation(static_d_safe_m=0.08, static_d_safe_range_m=1.0, detour_static_cap=on)
         env = make_env("custom", robots=robots, formulation=f)
         perceiver = find_perception(env).perceiver
-        radii = []
-        aim = perceiver.detour.aim
-        perceiver.detour.aim = lambda pos, goal, radius, *a, **k: (radii.append(radius.copy()),
-                                                                   aim(pos, goal, radius, *a, **k))[1]
+        radii = _record_radii(perceiver.detour)
         env.reset()
         d_safe = float(perceiver.params[0, 0, 2])
         assert d_safe > 0.08

@@ -677,6 +677,9 @@ class ParkedDetour:
             lengths += alive
             if not alive.any():
                 break
+        if self.route_slack > 0 and robots is not None:
+            self._keep_routes(preds, clear, ps, thrs, which, robots, ci * self.size + cj,
+                              gi * self.size + gj, nodes, lengths)
         if self.narrow_steps > 0 and robots is not None:
             # The robot's own cell and the next ``narrow_steps`` cells of its path.
             own = ci * self.size + cj
@@ -721,31 +724,28 @@ class ParkedDetour:
                 pts = paths[a]
                 k = int(np.nonzero(f)[0].max()) if f.any() else min(len(pts), self._near) - 1
                 out[rows[a]] = pts[k]
-        if self.route_slack > 0 and robots is not None:
-            self._keep_routes(out, preds, clear, ps, gs, thrs, which, robots)
         return out
 
-    def _keep_routes(self, out, preds, clear, ps, gs, thrs, which, robots) -> None:
+    def _keep_routes(self, preds, clear, ps, thrs, which, robots, starts, g_nodes, nodes,
+                     lengths) -> None:
         """``route_slack``: each robot's route is its old one, from the old route's cell nearest
-        to it, where that is within ``_ROUTE_REACH_M`` and costs at most (1 + route_slack) × its
-        shortest path's + ``_ROUTE_REACH_M`` (the distance to that cell included), else its
-        shortest path. A kept route re-aims the robot (``out``, in place) at the farthest of the
-        route's next ``lookahead_m`` of cells in sight. Each robot's route is remembered."""
-        steps = int(np.ceil(self.lookahead / self.cell))
+        to the robot (at ``ps``; its path starts at cell ``starts``), where that lies within
+        ``_ROUTE_REACH_M`` and costs at most (1 + route_slack) × the shortest path's +
+        ``_ROUTE_REACH_M`` (the distance to that cell included); else its shortest path. A kept route replaces the traced path's first cells
+        (``nodes`` (E, steps), ``lengths`` (E,), in place), so the robot is aimed along it as
+        along any path. Each robot's route is remembered."""
+        steps = nodes.shape[1]
         for e in range(len(preds)):
             key = (int(robots[0][e]), int(robots[1][e]))
             m = clear if which is None else clear[which[e]]
             thr = float(thrs[e])
-            si, sj = self._cells(ps[e])
-            gi, gj = self._cells(gs[e])
-            g_node = gi * self.size + gj
-            new = self._trace(preds[e], si * self.size + sj, g_node)
+            new = self._trace(preds[e], int(starts[e]), int(g_nodes[e]))
             if new is None:
                 self._routes.pop(key, None)
                 continue
             kept = None
             old = self._routes.get(key)
-            if old is not None and old[0] == g_node and len(old[1]) > 1:
+            if old is not None and old[0] == g_nodes[e] and len(old[1]) > 1:
                 pts = self.lo + self.cell * np.stack([old[1] // self.size, old[1] % self.size], -1)
                 dist = np.linalg.norm(pts - ps[e], axis=-1)
                 k = int(np.argmin(dist))
@@ -755,14 +755,8 @@ class ParkedDetour:
                     short = self._chain_cost(m, thr, new // self.size, new % self.size)
                     if cost <= (1 + self.route_slack) * short + _ROUTE_REACH_M:
                         kept = rest
-            self._routes[key] = (g_node, new if kept is None else kept)
-            if kept is None or np.array_equal(kept, new):
-                continue
-            head = kept[1:steps + 1]
-            pts = (self.lo + self.cell * np.stack([head // self.size, head % self.size], -1)
-                   ).astype(np.float64)
-            if head[-1] == g_node:
-                pts[-1] = gs[e]
-            free = ~self._blocked(m, ps[e], pts, np.full(len(pts), thr))
-            if free.any():
-                out[e] = pts[int(np.nonzero(free)[0].max())]
+            self._routes[key] = (int(g_nodes[e]), new if kept is None else kept)
+            if kept is not None:
+                head = kept[1:steps + 1]
+                nodes[e, :len(head)] = head
+                lengths[e] = len(head)

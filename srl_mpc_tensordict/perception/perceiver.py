@@ -315,20 +315,17 @@ class Perceiver:
         capped = torch.zeros_like(sc.stopped)
         if self.options.static_d_safe_stall_steps:  # a stalled robot plans for its static cap
             capped = capped | self.stalled
-        if self.detour_options.detour_static_cap and self.static_cap_m is not None:
-            # ... and so does a robot within the cap's range of its goal (everywhere without one)
-            rng = self.options.static_d_safe_range_m
-            capped = capped | (torch.ones_like(capped) if rng is None else
-                               (sc.state[..., :2] - sc.goal).norm(dim=-1) < rng)
+        if self.detour_options.detour_static_cap:  # ... and so does a robot near its goal
+            capped = capped | self.near_goal(sc)
         if self.static_cap_m is not None:
             d_safe = torch.where(capped, d_safe.clamp(max=self.static_cap_m), d_safe)
+        disc = sc.footprint.norm(dim=-1).amax(-1)  # circumscribed radius
         aim, target, used = self.detour.aim(
-            pos.numpy(), sc.goal.numpy(),
-            (sc.footprint.norm(dim=-1).amax(-1) + d_safe).numpy(),
+            pos.numpy(), sc.goal.numpy(), (disc + d_safe).numpy(),
             (~stopped).numpy(), stopped.numpy(), world_v.numpy(), sc.obstacle_geoms,
             None if line_start is None else line_start.numpy(),
             worlds=None if worlds is None else worlds.nonzero()[:, 0].tolist(), known=known,
-            disc=sc.footprint.norm(dim=-1).amax(-1).numpy())
+            disc=disc.numpy())
         if worlds is not None:
             keep = ~worlds.numpy()
             last_aim, last_target, last_used = self.last_detour
@@ -340,6 +337,14 @@ class Perceiver:
         to_aim = torch.as_tensor(aim) - pos
         return (torch.as_tensor(used), to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9),
                 torch.as_tensor(target))
+
+    def near_goal(self, sc: Scene) -> torch.Tensor:
+        """(B, N) bool: robots within ``static_d_safe_range_m`` of their goals, where
+        ``static_d_safe_m`` applies (every robot without a range)."""
+        rng = self.options.static_d_safe_range_m
+        if rng is None:
+            return torch.ones_like(sc.stopped)
+        return (sc.state[..., :2] - sc.goal).norm(dim=-1) < rng
 
     def neighbor_stopped(self, sc: Scene, neighbor: torch.Tensor) -> torch.Tensor:
         """``(B, N, K)`` whether each GSF neighbour slot holds an arrived or collided robot
@@ -424,7 +429,7 @@ class Perceiver:
         static = (gsf.neighbor >= n) | self.neighbor_stopped(sc, gsf.neighbor)
         if f.static_d_safe_range_m is not None:
             # With a range, only robots that near their goals see their static neighbours so.
-            near = (sc.state[..., :2] - sc.goal).norm(dim=-1) < f.static_d_safe_range_m
+            near = self.near_goal(sc)
             if f.static_d_safe_path_m is not None and self.detour is not None:
                 # ... and robots whose detour path ahead takes a gap narrower than they plan for
                 near = near | torch.as_tensor(self.last_narrow)
