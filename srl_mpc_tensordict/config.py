@@ -8,6 +8,7 @@ use (chosen by measurement, see ``docs/reproduction.md``).
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 from dataclasses import dataclass, field
 
@@ -153,6 +154,13 @@ class Formulation:
             re-costed on the current map, costs at most (1 + this) × the shortest path's (plus
             0.5 m), instead of switching to each new shortest path (0 = off; ``ParkedDetour``'s
             ``route_slack``).
+        crowd_escape_steps: with ``detour``, a robot that has moved less than ``crowd_escape_m``
+            over the last this many steps, farther than 1 m from its goal, is jammed: for the
+            next ``crowd_escape_hold_steps`` steps its reference is aimed along a grid path that
+            goes round every robot it senses, moving ones included (``guidance/crowd.py``;
+            0 = off).
+        crowd_escape_m: the displacement [m] under which a robot counts as jammed.
+        crowd_escape_hold_steps: how many steps a jammed robot follows its way out (>= 1).
         detour_static_cap: the detour plans for radius + min(d_safe, ``static_d_safe_m``) where
             the barrier keeps that from static objects (within ``static_d_safe_range_m`` of the
             goal), instead of radius + d_safe everywhere (False).
@@ -160,6 +168,13 @@ class Formulation:
             ``static_d_safe_m`` applies to) penalise their slack by ρ_obs × this (> 0; 1 = the
             same ρ as every barrier). Above 1 a robot held off a parked robot by the smaller
             clearance keeps it, instead of being pulled on into it by its reference.
+        rear_cone_rad: a robot drops the barrier against a neighbour that closes in on it from
+            behind, within this half-angle of its back [rad] (0 = off, the literal reading; below
+            π/2): the neighbour, which has the robot ahead of it, keeps its barrier against it.
+            Each barrier predicts the other robot at its last velocity, so without this a robot
+            with a faster one behind it must run ahead of it, and is pushed far off its way.
+            "Closes in from behind": μ̄ at k = 1 lies within the cone round the robot's heading,
+            the robot's nominal speed is >= 0 and d̄ falls over the horizon.
 
     Behind the MPC:
         guard: a robot keeps its MPC command only if, going on and then braking, it stays
@@ -253,8 +268,12 @@ class Formulation:
     static_d_safe_stall_steps: int = _option(0, ("perception",))
     static_d_safe_stall_m: float = _option(0.25, ("perception",))
     static_rho_scale: float = _option(1.0, ("qp",))
+    rear_cone_rad: float = _option(0.0, ("qp",))
     detour_static_cap: bool = _option(False, ("detour",))
     detour_route_slack: float = _option(0.0, ("detour",))
+    crowd_escape_steps: int = _option(0, ("detour",))
+    crowd_escape_m: float = _option(0.5, ("detour",))
+    crowd_escape_hold_steps: int = _option(30, ("detour",))
     guard: bool = _option(True, ("guard",), literal=False)
     guard_margin_m: float = _option(0.005, ("guard",))
     guard_neighbor_model: str = _option("increments", ("guard",))
@@ -308,6 +327,17 @@ class Formulation:
             if value is not None and not value >= 0:
                 allowed = "None (off) or >= 0" if name in optional else ">= 0"
                 raise ValueError(f"Formulation: {name}={value} must be {allowed}")
+        if not 0 <= self.rear_cone_rad < math.pi / 2:
+            raise ValueError(f"Formulation: rear_cone_rad={self.rear_cone_rad} must be in "
+                             "[0, π/2) rad (0 = off)")
+        if self.crowd_escape_steps and not self.detour:
+            raise ValueError(f"Formulation: crowd_escape_steps={self.crowd_escape_steps} needs "
+                             "detour=True (it plans on the detour's grid)")
+        if not (self.crowd_escape_steps >= 0 and self.crowd_escape_m > 0
+                and self.crowd_escape_hold_steps >= 1):
+            raise ValueError(f"Formulation: crowd_escape_steps={self.crowd_escape_steps} must be "
+                             f">= 0 (0 = off), crowd_escape_m={self.crowd_escape_m} > 0 and "
+                             f"crowd_escape_hold_steps={self.crowd_escape_hold_steps} >= 1")
         if not self.static_rho_scale > 0:
             raise ValueError(f"Formulation: static_rho_scale={self.static_rho_scale} must be > 0 "
                              "(1 = the same slack penalty as every barrier)")

@@ -550,6 +550,38 @@ def test_static_rho_scale_is_rho_obs_times_it_for_static_neighbours_only():
         Formulation(static_rho_scale=0.0)
 
 
+def test_rear_cone_drops_the_barrier_of_a_neighbour_closing_in_from_behind_only():
+    """``rear_cone_rad``: a neighbour whose μ̄ at k = 1 lies within the cone round the robot's
+    heading, and whose d̄ falls over the horizon while the robot's nominal speed is >= 0, adds
+    no barrier. Oracle: the plain module with exactly those neighbours made padding (their
+    index −1), the rest untouched; d_safe 0.6 m keeps barriers active, so dropping one shows."""
+    cone = 1.0
+    n = 40
+    td = random_instances(n, seed=23)
+    td.set(keys.MPC_PARAMS, torch.tensor([0.5, 2.0, 0.6], dtype=torch.float64).expand(n, 3).clone())
+    J = Formulation().n_cbf
+    th = td.get(keys.STATE)[:, 2].numpy()
+    mu1 = td.get(keys.GSF_DIRECTION)[:, :J, 0].numpy()  # (n, J, 2)
+    dist = td.get(keys.GSF_DISTANCE)[:, :J].numpy()
+    nbr = td.get(keys.GSF_NEIGHBOR)[:, :J].numpy()
+    fwd = (td.get(keys.NOMINAL_CONTROLS)[..., 0] >= 0).all(-1).numpy()
+    behind = mu1[..., 0] * np.cos(th)[:, None] + mu1[..., 1] * np.sin(th)[:, None] > math.cos(cone)
+    drop = behind & fwd[:, None] & (dist[..., -1] < dist[..., 0]) & (nbr >= 0)
+    assert 3 <= drop.sum() and drop.any(-1).sum() < n  # some robots drop a term, some do not
+    padded = td.clone()
+    padded.get(keys.GSF_NEIGHBOR)[:, :J][torch.as_tensor(drop)] = -1
+    with torch.no_grad():
+        got = _module("clarabel", Formulation(rear_cone_rad=cone))(td.clone()).get(keys.PLAN_CONTROLS)
+        expect = _module("clarabel", Formulation())(padded).get(keys.PLAN_CONTROLS)
+        plain = _module("clarabel", Formulation())(td.clone()).get(keys.PLAN_CONTROLS)
+    torch.testing.assert_close(got, expect, atol=1e-6, rtol=0)
+    rows = torch.as_tensor(drop.any(-1))
+    torch.testing.assert_close(got[~rows], plain[~rows], atol=1e-6, rtol=0)
+    assert (got[rows] - plain[rows]).abs().amax() > 1e-3  # dropping the term changes plans here
+    with pytest.raises(ValueError, match="rear_cone_rad=2"):
+        Formulation(rear_cone_rad=2.0)
+
+
 def test_env_flags_stopped_neighbours_as_static():
     env = make_env("random_polygon", n_robots=12, num_envs=2, seed=5,
                    formulation=Formulation(static_d_safe_range_m=None))

@@ -540,6 +540,8 @@ class SRLMPCModule(TensorDictModuleBase):
                 x.distance[:, :J], d_safe,
             )
             valid = (x.neighbor[:, :J] >= 0).to(s0.dtype)
+            if f.rear_cone_rad > 0:
+                valid = valid * ~self._closing_from_behind(x, J)
             if f.penalty == "hocbf":
                 G = hocbf_residual(H_lin.transpose(-1, -2), f.gamma, f.hocbf_horizon)
                 G = G.transpose(-1, -2)
@@ -555,6 +557,21 @@ class SRLMPCModule(TensorDictModuleBase):
             h = h * valid[:, :, None]
             out += [G.reshape(Bsz, -1, n_u), h.reshape(Bsz, -1)]
         return tuple(out)
+
+    def _closing_from_behind(self, x: _Inputs, J: int) -> torch.Tensor:
+        """(B, J) bool: neighbours that close in on the robot from behind (``rear_cone_rad``).
+
+        μ̄ (neighbour → ego) at k = 1 within ``rear_cone_rad`` of the robot's heading puts the
+        neighbour behind it; with the robot's nominal speed >= 0 its own motion opens that gap,
+        so a d̄ that falls from k = 1 to k = T is the neighbour's doing (a parked robot behind
+        never closes in).
+        """
+        th = x.state[:, 2]
+        heading = torch.stack((th.cos(), th.sin()), -1)  # (B, 2)
+        behind = (x.direction[:, :J, 0] * heading[:, None]).sum(-1) > math.cos(self.options.rear_cone_rad)
+        forward = (x.nominal_controls[:, :, 0] >= 0).all(-1)[:, None]
+        closing = x.distance[:, :J, -1] < x.distance[:, :J, 0]
+        return behind & forward & closing & (x.neighbor[:, :J] >= 0)
 
     # ------------------------------------------------------------------ solve
     def _call_layer(self, params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

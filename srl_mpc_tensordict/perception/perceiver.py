@@ -40,6 +40,7 @@ from ..geometry.gsf import GSF, compute_gsf
 from ..geometry.polygon import to_world
 from ..geometry.sensing import sensed_robots
 from ..guidance import ParkedDetour
+from ..guidance.crowd import CrowdEscape
 
 
 @dataclass
@@ -117,6 +118,20 @@ class Perceiver:
                                     narrow_m=d.static_d_safe_path_m or 0.0,
                                     route_slack=d.detour_route_slack)
                        if d.detour else None)
+        # ``crowd_escape_steps``: a way out of jams round every sensed robot (``guidance/crowd.py``):
+        # each robot's positions over the last W steps (a ring, slot = step % W), how many steps
+        # it has counted, the steps left of its way out and its aim point.
+        self.escape = None
+        if d.crowd_escape_steps:
+            g = self.detour
+            self.escape = CrowdEscape(g._grid, g.size, g.lo, g.cell, penalty=d.detour_penalty,
+                                      contact_penalty=max(d.detour_contact_penalty or 400.0,
+                                                          d.detour_penalty))
+            self.esc_hist = torch.zeros(d.crowd_escape_steps, b, n, 2, dtype=f64)
+            self.esc_ptr = 0
+            self.esc_count = torch.zeros(b, n, dtype=torch.int64)
+            self.esc_left = torch.zeros(b, n, dtype=torch.int64)
+            self.esc_aim = torch.zeros(b, n, 2, dtype=f64)
         # The last observation's shapely and detour results, which a partial training reset
         # reuses for the worlds it did not redraw (``observe(worlds=...)``).
         self.last_gsf = self.last_detour = None
@@ -151,6 +166,9 @@ class Perceiver:
         self.best_goal_m[bi, i] = math.inf
         self.since_progress[bi, i] = 0
         self.stalled[bi, i] = False
+        if self.escape is not None:
+            self.esc_count[bi, i] = 0
+            self.esc_left[bi, i] = 0
 
     def update_stall(self, sc: Scene, worlds: torch.Tensor | None = None) -> torch.Tensor:
         """``static_d_safe_stall_steps``: count each active robot's steps without
@@ -166,6 +184,48 @@ class Perceiver:
                                           self.since_progress)
         self.stalled |= live & (self.since_progress >= f.static_d_safe_stall_steps)
         return self.stalled
+
+    def crowd_escape(self, sc: Scene, worlds: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``crowd_escape_steps``: update each robot's jam count and plan the ways out.
+
+        Returns ``(B, N)`` bool, the robots on their way out of a jam this step, and ``(B, N, 2)``
+        their aim points [m] (``guidance/crowd.py``). ``worlds`` ((B,) bool): those worlds only.
+        """
+        d = self.detour_options
+        w, hold = d.crowd_escape_steps, d.crowd_escape_hold_steps
+        pos = sc.state[..., :2]
+        live = ~sc.stopped if worlds is None else ~sc.stopped & worlds[:, None]
+        slot = self.esc_ptr % w
+        moved = (pos - self.esc_hist[slot]).norm(dim=-1)
+        far = (pos - sc.goal).norm(dim=-1) > 1.0
+        jam = live & far & (self.esc_count >= w) & (moved < d.crowd_escape_m) & (self.esc_left == 0)
+        self.esc_hist[slot] = pos
+        self.esc_ptr += 1
+        self.esc_count = torch.where(live, self.esc_count + 1, torch.zeros_like(self.esc_count))
+        self.esc_left = torch.where(jam, hold, torch.where(live, self.esc_left, 0))
+        escaping = self.esc_left > 0
+        if escaping.any():
+            radius = sc.footprint.norm(dim=-1).amax(-1)  # (B, N) circumscribed [m]
+            need = radius + self.params[..., 2]
+            if sc.n_obstacles:
+                o_c = sc.obstacles.mean(-2)
+                o_r = (sc.obstacles - o_c[..., None, :]).norm(dim=-1).amax(-1)
+            for bi, i in escaping.nonzero().tolist():
+                if (hold - int(self.esc_left[bi, i])) % 5:  # plan every 5 steps of the way out
+                    continue
+                objs = self.sensed[bi, i] | (self.seen[bi, i] & sc.stopped[bi])
+                objs[i] = False
+                centres, radii = pos[bi, objs], radius[bi, objs]
+                if sc.n_obstacles:
+                    centres, radii = torch.cat([centres, o_c[bi]]), torch.cat([radii, o_r[bi]])
+                self.esc_aim[bi, i] = torch.as_tensor(self.escape.aim(
+                    pos[bi, i].numpy(), sc.goal[bi, i].numpy(), float(radius[bi, i]),
+                    float(need[bi, i]), centres.numpy(), radii.numpy()))
+            self.esc_left = torch.where(escaping, self.esc_left - 1, self.esc_left)
+            # A robot whose way out ends counts its steps afresh.
+            self.esc_count = torch.where(escaping & (self.esc_left == 0), 0, self.esc_count)
+        return escaping, self.esc_aim
 
     def reset_detour(self, worlds) -> None:
         if self.detour is not None:
@@ -275,6 +335,16 @@ class Perceiver:
                 direction = torch.where(used[..., None], aim_dir, direction)
                 s0 = torch.where(used, torch.zeros_like(s0), s0)
                 length = torch.where(used, d_goal, length)
+        if self.escape is not None:
+            esc, esc_aim = self.crowd_escape(sc, worlds)
+            if esc.any():
+                to_aim = esc_aim - pos
+                esc_dir = to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+                goal_pt = torch.where(esc[..., None], sc.goal, goal_pt)
+                origin = torch.where(esc[..., None], pos, origin)
+                direction = torch.where(esc[..., None], esc_dir, direction)
+                s0 = torch.where(esc, torch.zeros_like(s0), s0)
+                length = torch.where(esc, (sc.goal - pos).norm(dim=-1), length)
         remaining = (length - s0).clamp(min=0.0)
         v_ref = torch.full_like(length, lim.v_ref_mps)
         if f.ref_taper_m > 0:
