@@ -3,12 +3,15 @@
 
     python lightning_jobs/diagnose.py --controller srl_mpc --robots 25 --episodes 32 --seed validation
     python lightning_jobs/diagnose.py --controller orca --robots 25 --episodes 16 --seed validation
+    python lightning_jobs/diagnose.py --controller srl_mpc --robots 40 --episodes 24 --time-budget
 
 Runs the evaluation protocol and prints one row per unfinished robot
 (``srl_mpc_tensordict.evaluation.diagnostics.unfinished_robots``: distance to its goal, λ, speed,
 distances to parked and unfinished robots, whether its goal is out of reach of a disc planner,
 the clearance at which a disc round it still has a way to its goal),
-then a summary. Use the validation families; a choice made on the test family does not count.
+then a summary. With ``--time-budget`` it also prints where the robots' time goes before they
+arrive, binned by arrival step (``TimeBudget``: path against the straight line, steps at rest
+and under way). Use the validation families; a choice made on the test family does not count.
 """
 
 from __future__ import annotations
@@ -29,13 +32,21 @@ def main(argv=None):
     p.add_argument("--num-envs", type=int, default=16)
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="make_controller options, e.g. detour_margin_m=0.2")
+    p.add_argument("--time-budget", action="store_true",
+                   help="also print each arrival-step bin's path, rest and speed (TimeBudget)")
     args = p.parse_args(argv)
     import numpy as np
     import torch
 
+    from srl_mpc_tensordict import keys as K
+    from srl_mpc_tensordict.config import RobotLimits
     from srl_mpc_tensordict.controllers import make_controller
     from srl_mpc_tensordict.envs import make_env
-    from srl_mpc_tensordict.evaluation.diagnostics import UNFINISHED_FIELDS, unfinished_robots
+    from srl_mpc_tensordict.evaluation.diagnostics import (
+        UNFINISHED_FIELDS,
+        TimeBudget,
+        unfinished_robots,
+    )
     from srl_mpc_tensordict.evaluation.runner import run_episodes
     from srl_mpc_tensordict.seeds import resolve_seed
 
@@ -50,12 +61,23 @@ def main(argv=None):
                    **ctrl.env_kwargs())
     last = {}
     outcomes, rows = [], []
+    budget = None
     for start in range(0, len(episodes), b):
         chunk = episodes[start:start + b]
-        records, _, _ = run_episodes(ctrl, env, chunk,
-                                     callback=lambda td: last.__setitem__("td", td["next"]))
+        if args.time_budget:
+            budget = budget or TimeBudget(len(chunk), dt_s=RobotLimits().dt_s)
+            budget.n_worlds = len(chunk)
+
+        def on_step(td):
+            last["td"] = td["next"]
+            if budget is not None:
+                budget.update(td)
+
+        records, _, _ = run_episodes(ctrl, env, chunk, callback=on_step)
         outcomes += [r["outcome"] for r in records]
         rows += unfinished_robots(last["td"], chunk)
+        if budget is not None:
+            budget.close(last["td"].get(K.GOAL).double().numpy())
     print(" ".join(UNFINISHED_FIELDS))
     for r in rows:
         print(" ".join(f"{r[k]:.2f}" if isinstance(r[k], float) else str(r[k])
@@ -69,6 +91,13 @@ def main(argv=None):
           f"{sum(r['disc_path_margin_m'] >= 0 for r in rows)} with a way to it for the disc round "
           f"them ({sum(r['disc_path_margin_m'] >= 0.2 for r in rows)} with 0.2 m to spare); "
           f"median distance to goal {np.median([r['d_goal_m'] for r in rows] or [np.nan]):.2f} m")
+    if budget is not None:
+        table = budget.table()
+        print("| " + " | ".join(table[0]) + " |")
+        print("| " + " | ".join("---" for _ in table[0]) + " |")
+        for r in table:
+            print("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v)
+                                    for v in r.values()) + " |")
     return rows
 
 

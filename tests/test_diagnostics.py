@@ -1,8 +1,12 @@
 """Per-cause failure breakdown (``evaluation/diagnostics.py``) against hand-placed worlds."""
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
+from srl_mpc_tensordict import keys as K
 from srl_mpc_tensordict import make_env
 from srl_mpc_tensordict.evaluation.diagnostics import episode_cause
 
@@ -132,3 +136,32 @@ def test_diagnose_job_runs_and_summarises(capsys, repo_root):
     assert "manual_mpc N=4: 2 episodes, S/C/T" in out
     assert out.splitlines()[0].startswith("episode robot d_goal_m")
     assert len(out.splitlines()) == len(rows) + 2
+
+
+def test_time_budget_counts_path_rest_and_arrival_against_a_hand_made_episode():
+    """``TimeBudget``: robot 0 drives 0.1 m a step along x and arrives at its 5th step; robot 1
+    stands 3 steps, then drives 0.2 m a step to the end (8 steps, never arrives). Oracle: the
+    sums written out by hand."""
+    from tensordict import TensorDict
+
+    from srl_mpc_tensordict.evaluation.diagnostics import TimeBudget
+
+    def pose(t):
+        x0 = 0.1 * min(t, 5)
+        x1 = 0.2 * max(t - 3, 0)
+        return torch.tensor([[[x0, 0.0, 0.0], [x1, 5.0, 0.0]]], dtype=torch.float64)
+
+    budget = TimeBudget(1, dt_s=0.1, rest_mps=0.1)
+    for t in range(8):
+        arrived = torch.tensor([[[t + 1 >= 5], [False]]])
+        td = TensorDict({K.STATE: pose(t), "next": TensorDict({K.STATE: pose(t + 1),
+                                                               K.ARRIVED: arrived}, [1])}, [1])
+        budget.update(td)
+    budget.close(np.array([[[0.5, 0.0], [3.0, 5.0]]]))
+    (a0, s0, p0, r0), (a1, s1, p1, r1) = budget.rows
+    assert (a0, r0) == (5, 0) and math.isclose(s0, 0.5) and math.isclose(p0, 0.5)
+    assert (a1, r1) == (8, 3) and math.isclose(s1, 3.0) and math.isclose(p1, 1.0)
+    rows = budget.table(bins=(0, 6, 9))
+    assert [r["robots"] for r in rows] == [1, 1]
+    assert math.isclose(rows[1]["speed_moving_mps"], 1.0 / (5 * 0.1))
+    assert math.isclose(rows[1]["ratio"], 1.0 / 3.0)

@@ -163,3 +163,76 @@ def unfinished_robots(td, episodes: list[int], disc_margin_m: float = 0.1) -> li
                                                        [polys[j] for j in parked] + obstacles[w]),
             })
     return rows
+
+
+# Arrival-step bins of ``TimeBudget.table`` (steps; the last bin holds the robots that never
+# arrived, at the episode limit).
+BUDGET_BINS = (0, 200, 300, 400, 501)
+
+
+class TimeBudget:
+    """Where each robot's time goes before it arrives: path driven against the straight line,
+    steps at rest and steps under way, binned by arrival step.
+
+    Call :meth:`update` with every step's ``td`` (the one ``run_episodes`` passes its callback:
+    the observation before the step and its ``"next"``; batch (B, N)). A robot counts from the
+    reset until the step it arrives (or the chunk's last step); a step "at rest" moves it less
+    than ``rest_mps`` × Δt.
+
+    Args:
+        n_worlds: how many of the batch's worlds to read (the chunk's, not its padding);
+            dt_s: the control period [s]; rest_mps: the speed under which a step is at rest.
+    """
+
+    def __init__(self, n_worlds: int, dt_s: float = 0.1, rest_mps: float = 0.1):
+        self.n_worlds, self.dt, self.rest = int(n_worlds), float(dt_s), float(rest_mps)
+        self.rows: list[tuple[int, float, float, int]] = []
+        self._start = self._path = self._rest = self._steps = self._done = None
+
+    def update(self, td) -> None:
+        w = self.n_worlds
+        pos = td.get(K.STATE)[:w, :, :2].double().numpy()
+        nxt = td.get("next")
+        new = nxt.get(K.STATE)[:w, :, :2].double().numpy()
+        arrived = nxt.get(K.ARRIVED)[:w, :, 0].numpy()
+        if self._start is None:
+            shape = pos.shape[:2]
+            self._start, self._path = pos.copy(), np.zeros(shape)
+            self._rest, self._steps = np.zeros(shape, dtype=int), np.zeros(shape, dtype=int)
+            self._done = np.zeros(shape, dtype=bool)
+        live = ~self._done
+        step = np.linalg.norm(new - pos, axis=-1)
+        self._path += np.where(live, step, 0.0)
+        self._rest += live & (step < self.rest * self.dt)
+        self._steps += live
+        self._done |= arrived
+
+    def close(self, goal: np.ndarray) -> None:
+        """End the chunk: record each robot's (arrival step, straight distance from its start to
+        ``goal`` (B, N, 2) [m], path [m], steps at rest) and start afresh."""
+        if self._start is None:
+            return
+        straight = np.linalg.norm(goal[: self.n_worlds] - self._start, axis=-1)
+        for a, s, p, r in zip(self._steps.ravel(), straight.ravel(), self._path.ravel(),
+                              self._rest.ravel()):
+            if a > 0:  # robots that start inside the arrival radius take no step
+                self.rows.append((int(a), float(s), float(p), int(r)))
+        self._start = None
+
+    def table(self, bins=BUDGET_BINS) -> list[dict]:
+        """One row per arrival-step bin: robots, mean straight distance and path [m], median
+        path / straight ratio, mean steps at rest and under way, mean speed under way [m/s]."""
+        rows = np.array(self.rows, dtype=float).reshape(-1, 4)
+        out = []
+        for lo, hi in zip(bins[:-1], bins[1:]):
+            m = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+            if not m.any():
+                continue
+            a, s, p, r = rows[m].T
+            way = a - r
+            out.append({"arrival_steps": f"[{lo}, {hi})", "robots": int(m.sum()),
+                        "straight_m": float(s.mean()), "path_m": float(p.mean()),
+                        "ratio": float(np.median(p / np.maximum(s, 0.3))),
+                        "rest_steps": float(r.mean()), "moving_steps": float(way.mean()),
+                        "speed_moving_mps": float(p.sum() / max(way.sum() * self.dt, 1e-9))})
+        return out
