@@ -406,6 +406,37 @@ def test_frozen_lambda_space_survives_save_and_load(tmp_path):
     assert torch.allclose(find_perception(env).perceiver.params[0, :, 0], torch.full((3,), 0.5, dtype=torch.float64))
 
 
+def test_lambda_high_w_p_widens_the_box_and_travels_with_the_policy_file(tmp_path):
+    """``lambda_high_w_p``: the top of Λ for w_p only; the exported file carries it, so the
+    env clips the deployed λ to the same box. Oracle: SPEC §5's box for the other bounds, and
+    the clip λ + Δλ ∈ Λ worked by hand."""
+    from srl_mpc_tensordict.config import Formulation, ParamSpace, RobotLimits
+    from srl_mpc_tensordict.modules.params import ParameterUpdate
+
+    assert TrainConfig().param_space().high == ParamSpace().high  # default: SPEC §5
+    space = TrainConfig(lambda0_w_p=0.01, lambda0_w_u=10.0, lambda_high_w_p=3.0).param_space()
+    assert space.high == (3.0, *ParamSpace().high[1:]) and space.low == ParamSpace().low
+    td = TensorDict({K.MPC_PARAMS: torch.tensor([[0.8, 10.0, 0.2], [2.8, 5.0, 0.2]]),
+                     K.DELTA_PARAMS: torch.tensor([[0.5, 0.0, 0.0], [0.5, 0.0, 0.0]])}, [2])
+    lam = ParameterUpdate(space)(td)[K.MPC_PARAMS]
+    assert torch.allclose(lam[:, 0], torch.tensor([1.3, 3.0]))  # above SPEC's 1.0, clipped at 3
+    path = save_policy_checkpoint(tmp_path / "p.pt", PolicyNetworks(), Formulation(),
+                                  RobotLimits(), space)
+    ctrl = load_srl_mpc(path)
+    assert ctrl.params == space
+    env = make_env("random_polygon", n_robots=2, num_envs=1, seed=2, **ctrl.env_kwargs())
+    td = env.reset()
+    td.set(K.MPC_PARAMS, torch.tensor([[[2.5, 5.0, 0.3], [4.0, 5.0, 0.3]]]))
+    td.set(K.ACTION, torch.zeros(1, 2, 2))
+    env.step(td)
+    w_p = find_perception(env).perceiver.params[0, :, 0]
+    assert torch.allclose(w_p, torch.tensor([2.5, 3.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match="lambda_high_w_p=-1.0 must be a finite number > 0"):
+        TrainConfig(lambda_high_w_p=-1.0)
+    with pytest.raises(ValueError, match=r"initial w_p=1.0 is outside Λ = \[0.01, 0.5\]"):
+        TrainConfig(lambda0_w_p=1.0, lambda_high_w_p=0.5)
+
+
 def test_kl_to_init_is_the_kl_of_the_tanh_normals_and_zero_at_the_start(batch_and_module):
     """``kl_to_init``'s penalty: closed-form KL of the pre-tanh Gaussians. Oracle: a Monte Carlo
     estimate of KL(π_θ ‖ π_init) on the actor's own TanhNormal distributions."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import types
 from dataclasses import dataclass, fields
@@ -121,6 +122,9 @@ class TrainConfig:
             empty = all three adapted, the paper). A frozen component's Λ is the single point λ₀,
             stored with the exported policy, so evaluation holds it too. The actor still samples
             that Δλ component: it has no effect, but enters the log-prob and the entropy bonus.
+        lambda_high_w_p: the top of Λ for w_p (SPEC §5: 1.0). The shipped policy keeps w_p at
+            1.0 whenever it can, so a wider box lets training find out whether it wants more.
+            Stored with the exported policy, so evaluation clips to the same box.
         reward_barrier: what the safety log-barrier measures against: ``"own"`` d_safe (the
             paper) or ``"fixed"`` 0.2 m (see ``RewardConfig.barrier``).
         reward_timeout: one-off penalty when a training robot times out (0 = the paper's).
@@ -189,6 +193,7 @@ class TrainConfig:
     lambda0_d_safe: float = 0.2
     reward_progress: float = 0.0
     lambda_frozen: str = ""
+    lambda_high_w_p: float = 1.0
     reward_barrier: str = "own"
     reward_timeout: float = 0.0
     reward_stall: float = 0.0
@@ -247,10 +252,14 @@ class TrainConfig:
         if not isinstance(self.lambda_frozen, str):
             raise TypeError(f"TrainConfig: lambda_frozen={self.lambda_frozen!r} must be a "
                              "comma-separated string, e.g. 'w_u' or 'w_p,w_u'")
+        if not (math.isfinite(float(self.lambda_high_w_p)) and self.lambda_high_w_p > 0):
+            raise ValueError(f"TrainConfig: lambda_high_w_p={self.lambda_high_w_p} must be a "
+                             "finite number > 0 (the top of Λ for w_p; SPEC §5: 1.0)")
         try:
             self.param_space()
         except ValueError as err:
-            raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen: {err}") from None
+            raise ValueError(f"TrainConfig: lambda0_* / lambda_frozen / lambda_high_w_p: "
+                             f"{err}") from None
         self.stages()  # a malformed mix is refused here
         try:
             self.formulation_preset()
@@ -265,7 +274,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: reward_* (RewardConfig field names): {err}") from None
 
     def param_space(self):
-        """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``."""
+        """The λ space of training: SPEC §5's box and increments, initial λ from ``lambda0_*``,
+        the top of w_p from ``lambda_high_w_p``."""
 
         names = ("w_p", "w_u", "d_safe")
         frozen = [x.strip() for x in self.lambda_frozen.split(",") if x.strip()]
@@ -274,9 +284,10 @@ class TrainConfig:
             raise ValueError(f"lambda_frozen={self.lambda_frozen!r} names {unknown}; allowed: "
                              f"comma-separated {list(names)}")
         initial = (self.lambda0_w_p, self.lambda0_w_u, self.lambda0_d_safe)
-        base = ParamSpace(initial=initial)
-        low = tuple(x if n in frozen else lo for n, x, lo in zip(names, initial, base.low))
-        high = tuple(x if n in frozen else hi for n, x, hi in zip(names, initial, base.high))
+        spec = ParamSpace()
+        top = (float(self.lambda_high_w_p), *spec.high[1:])
+        low = tuple(x if n in frozen else lo for n, x, lo in zip(names, initial, spec.low))
+        high = tuple(x if n in frozen else hi for n, x, hi in zip(names, initial, top))
         return ParamSpace(initial=initial, low=low, high=high)
 
     def stages(self) -> list[tuple[str, int, int]]:
@@ -407,7 +418,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
                   "threads"),
     "task": ("scenario", "n_robots", "mix", "seed", "lambda0_w_p", "lambda0_w_u", "lambda0_d_safe",
-             "lambda_frozen"),
+             "lambda_frozen", "lambda_high_w_p"),
     "reward": ("reward_progress", "reward_barrier", "reward_timeout", "reward_stall",
                "reward_world_stall"),
     "formulation": ("formulation", "solver", "rollout_solver", "detour", "guard",
