@@ -7,7 +7,7 @@ guard. In dense crowds (N = 40) robots jam among moving robots for hundreds of s
 is jammed. For the next ``crowd_escape_hold_steps`` steps its reference is aimed along a grid
 shortest path to its goal that goes round every robot it senses now (moving or not, each as
 its circumscribed disc where it stands), the stopped robots it has seen and the obstacle parts
-(as their bounding discs). The path is planned again every ``_REPLAN_STEPS`` steps of the hold.
+(as their bounding discs). The path is planned again every ``REPLAN_STEPS`` steps of the hold.
 Afterwards the robot counts its steps afresh.
 
 The grid and the search are the detour's (``ParkedDetour``'s ``GridGraph``, ``GridSearch``); a
@@ -26,7 +26,7 @@ from .grid_search import NULL, GridGraph, GridSearch
 from .sight import segments_blocked
 
 # Steps between two plans of one escaping robot.
-_REPLAN_STEPS = 5
+REPLAN_STEPS = 5
 
 
 class CrowdEscape:

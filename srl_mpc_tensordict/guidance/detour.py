@@ -167,6 +167,11 @@ class ParkedDetour:
                                         np.r_[self._len, self._len][order] * 0.5)
         self.reset()
 
+    @property
+    def graph(self) -> GridGraph:
+        """The grid graph every search runs on (shared with ``guidance/crowd.py``)."""
+        return self._grid
+
     def reset(self, worlds=None) -> None:
         """Forget the maps of ``worlds`` (all by default), e.g. after a reset or respawn."""
         worlds = range(self.b) if worlds is None else worlds

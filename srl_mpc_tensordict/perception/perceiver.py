@@ -40,7 +40,17 @@ from ..geometry.gsf import GSF, compute_gsf
 from ..geometry.polygon import to_world
 from ..geometry.sensing import sensed_robots
 from ..guidance import ParkedDetour
-from ..guidance.crowd import CrowdEscape
+from ..guidance.crowd import REPLAN_STEPS, CrowdEscape
+
+
+def _from_position(mask, pos, aim_dir, goal, length_new, goal_pt, origin, direction, s0, length):
+    """Where ``mask`` (B, N) holds, restart a straight reference at the robot's position ``pos``
+    (B, N, 2) along ``aim_dir`` (B, N, 2), towards ``goal`` (B, N, 2) over ``length_new`` (B, N)
+    [m]; elsewhere keep (goal_pt, origin, direction, s0, length) as they are."""
+    m2 = mask[..., None]
+    return (torch.where(m2, goal, goal_pt), torch.where(m2, pos, origin),
+            torch.where(m2, aim_dir, direction), torch.where(mask, torch.zeros_like(s0), s0),
+            torch.where(mask, length_new, length))
 
 
 @dataclass
@@ -124,7 +134,7 @@ class Perceiver:
         self.escape = None
         if d.crowd_escape_steps:
             g = self.detour
-            self.escape = CrowdEscape(g._grid, g.size, g.lo, g.cell, penalty=d.detour_penalty,
+            self.escape = CrowdEscape(g.graph, g.size, g.lo, g.cell, penalty=d.detour_penalty,
                                       contact_penalty=max(d.detour_contact_penalty or 400.0,
                                                           d.detour_penalty))
             self.esc_hist = torch.zeros(d.crowd_escape_steps, b, n, 2, dtype=f64)
@@ -212,7 +222,7 @@ class Perceiver:
                 o_c = sc.obstacles.mean(-2)
                 o_r = (sc.obstacles - o_c[..., None, :]).norm(dim=-1).amax(-1)
             for bi, i in escaping.nonzero().tolist():
-                if (hold - int(self.esc_left[bi, i])) % 5:  # plan every 5 steps of the way out
+                if (hold - int(self.esc_left[bi, i])) % REPLAN_STEPS:  # plan again every few steps
                     continue
                 objs = self.sensed[bi, i] | (self.seen[bi, i] & sc.stopped[bi])
                 objs[i] = False
@@ -328,23 +338,19 @@ class Perceiver:
                 world_v = to_world(sc.footprint, sc.state)
             used, aim_dir, target = self._detour_direction(sc, world_v, line_start, worlds)
             if used.any():
-                goal_pt = torch.where(used[..., None], target, goal_pt)
                 # A blocked robot's reference starts at its position and heads for the aim point.
-                d_goal = (target - pos).norm(dim=-1)
-                origin = torch.where(used[..., None], pos, origin)
-                direction = torch.where(used[..., None], aim_dir, direction)
-                s0 = torch.where(used, torch.zeros_like(s0), s0)
-                length = torch.where(used, d_goal, length)
+                goal_pt, origin, direction, s0, length = _from_position(
+                    used, pos, aim_dir, target, (target - pos).norm(dim=-1),
+                    goal_pt, origin, direction, s0, length)
         if self.escape is not None:
             esc, esc_aim = self.crowd_escape(sc, worlds)
             if esc.any():
+                # A jammed robot heads for its way out's aim point, with its goal's length.
                 to_aim = esc_aim - pos
                 esc_dir = to_aim / to_aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-                goal_pt = torch.where(esc[..., None], sc.goal, goal_pt)
-                origin = torch.where(esc[..., None], pos, origin)
-                direction = torch.where(esc[..., None], esc_dir, direction)
-                s0 = torch.where(esc, torch.zeros_like(s0), s0)
-                length = torch.where(esc, (sc.goal - pos).norm(dim=-1), length)
+                goal_pt, origin, direction, s0, length = _from_position(
+                    esc, pos, esc_dir, sc.goal, (sc.goal - pos).norm(dim=-1),
+                    goal_pt, origin, direction, s0, length)
         remaining = (length - s0).clamp(min=0.0)
         v_ref = torch.full_like(length, lim.v_ref_mps)
         if f.ref_taper_m > 0:
