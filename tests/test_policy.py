@@ -479,6 +479,28 @@ def test_kl_to_init_is_the_kl_of_the_tanh_normals_and_zero_at_the_start(batch_an
     assert torch.isclose(kl.detach(), closed.mean(), rtol=1e-5)
 
 
+def test_entropy_schedule_is_linear_in_frames_and_drives_the_loss(batch_and_module):
+    """``entropy_coeff_final``: the coefficient the PPO update uses after f frames is
+    c0 + (c1 − c0)·min(f / frames, 1). Oracle: that formula, and torchrl's entropy term,
+    loss_entropy = −coefficient × entropy, on the loss the update computes."""
+    batch, base = batch_and_module
+    cfg = TrainConfig(**{**base.cfg.to_dict(), "frames": 4000, "entropy_coeff": 0.02,
+                         "entropy_coeff_final": 0.004})
+    for f, want in ((0, 0.02), (1000, 0.016), (2000, 0.012), (4000, 0.004), (9000, 0.004)):
+        assert cfg.entropy_coeff_at(f) == pytest.approx(want)
+    assert base.cfg.entropy_coeff_at(3000) == base.cfg.entropy_coeff  # no schedule: constant
+    module = PPOModule(cfg)
+    module.frames_done = 3000
+    assert module.apply_entropy_schedule() == pytest.approx(0.008)  # what ppo_update calls first
+    batch = batch.clone()
+    with torch.no_grad():
+        module.gae(batch)
+        out = module.loss(flatten_active(batch)[:64])
+    assert float(out["loss_entropy"]) == pytest.approx(-0.008 * float(out["entropy"]), rel=1e-5)
+    with pytest.raises(ValueError, match="entropy_coeff_final=-0.1 must be >= 0"):
+        TrainConfig(entropy_coeff_final=-0.1)
+
+
 def test_kl_to_init_needs_an_anchor_and_a_non_negative_weight():
     with pytest.raises(ValueError, match="kl_to_init=0.1 needs init_from"):
         TrainConfig(kl_to_init=0.1)

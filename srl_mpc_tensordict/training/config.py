@@ -63,6 +63,10 @@ class TrainConfig:
         minibatch: robot-frames per PPO minibatch (paper 500); epochs: passes per batch (paper 3).
         gamma, gae_lambda: discount and GAE λ (0.99, 0.95).
         clip_epsilon, entropy_coeff, critic_coeff: ClipPPOLoss coefficients (0.2, 0.01, 1.0).
+        entropy_coeff_final: an entropy schedule: the coefficient goes linearly from
+            ``entropy_coeff`` at frame 0 to this value at ``frames`` (:meth:`entropy_coeff_at`;
+            resumed runs carry on from their frame count). None = ``entropy_coeff`` throughout
+            (the paper's loss).
         kl_to_init: weight of a KL(π_θ ‖ π_init) penalty on every minibatch, π_init being the
             frozen ``init_from`` policy (0 = off, the paper's loss). An anchor against the drift
             of long fine-tunes to low w_u; needs ``init_from``.
@@ -158,6 +162,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
     entropy_coeff: float = 0.01
+    entropy_coeff_final: float | None = None
     kl_to_init: float = 0.0
     critic_coeff: float = 1.0
     lr: float = 3e-4
@@ -241,6 +246,9 @@ class TrainConfig:
         for name in ("val_every", "val_first"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 0")
+        if self.entropy_coeff_final is not None and not self.entropy_coeff_final >= 0:
+            raise ValueError(f"TrainConfig: entropy_coeff_final={self.entropy_coeff_final} must "
+                             "be >= 0 (None = entropy_coeff throughout)")
         if not self.kl_to_init >= 0:
             raise ValueError(f"TrainConfig: kl_to_init={self.kl_to_init} must be >= 0 (0 = off)")
         if self.kl_to_init > 0 and not self.init_from:
@@ -402,6 +410,15 @@ class TrainConfig:
                              f"{list(SECTIONS)}")
         return types.SimpleNamespace(**flat_to_nested(self.to_dict())[name])
 
+    def entropy_coeff_at(self, frames: int) -> float:
+        """The entropy coefficient after ``frames`` robot-frames: ``entropy_coeff`` without a
+        schedule, else linear from ``entropy_coeff`` (frame 0) to ``entropy_coeff_final``
+        (``self.frames`` and beyond)."""
+        if self.entropy_coeff_final is None:
+            return self.entropy_coeff
+        t = min(max(frames, 0) / self.frames, 1.0)
+        return self.entropy_coeff + t * (self.entropy_coeff_final - self.entropy_coeff)
+
     def to_nested(self) -> dict:
         """The config as a nested mapping: sections ppo, collector, task, reward, formulation,
         run (``configs/*.yaml``'s format; :func:`nested_to_flat` reads it back)."""
@@ -413,7 +430,7 @@ class TrainConfig:
 # (``reward: {progress: 1.0}`` is ``reward_progress``).
 SECTIONS: dict[str, tuple[str, ...]] = {
     "ppo": ("frames", "frames_per_batch", "minibatch", "epochs", "gamma", "gae_lambda",
-            "clip_epsilon", "entropy_coeff", "kl_to_init", "critic_coeff", "lr", "max_grad_norm",
+            "clip_epsilon", "entropy_coeff", "entropy_coeff_final", "kl_to_init", "critic_coeff", "lr", "max_grad_norm",
             "init_log_scale", "init_from", "ppo_threads"),
     "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
                   "threads"),

@@ -449,6 +449,8 @@ class PPOModule(pl.LightningModule):
         if m == 0:
             return {}
         mb = math.ceil(m / self.n_minibatches)
+        if cfg.entropy_coeff_final is not None:
+            logs["entropy_coeff"] = [self.apply_entropy_schedule()]
         for _ in range(cfg.epochs):
             perm = torch.randperm(m)
             for i in range(self.n_minibatches):
@@ -472,6 +474,13 @@ class PPOModule(pl.LightningModule):
                     if k in out:
                         logs.setdefault(k, []).append(float(out[k].detach().mean()))
         return {k: sum(v) / len(v) for k, v in logs.items()}
+
+    def apply_entropy_schedule(self) -> float:
+        """Set the loss's entropy coefficient to ``cfg.entropy_coeff_at`` the frames trained so
+        far (``TrainConfig.entropy_coeff_final``), and return it."""
+        value = self.cfg.entropy_coeff_at(self.frames_done)
+        self.loss.entropy_coeff.fill_(value)
+        return value
 
     def kl_to_anchor(self, data: TensorDictBase) -> torch.Tensor:
         """Mean over the (M,) frames of ``data`` of KL(π_θ(·|o) ‖ π_init(·|o)) [nats].
