@@ -430,8 +430,8 @@ class TrainConfig:
 # (``reward: {progress: 1.0}`` is ``reward_progress``).
 SECTIONS: dict[str, tuple[str, ...]] = {
     "ppo": ("frames", "frames_per_batch", "minibatch", "epochs", "gamma", "gae_lambda",
-            "clip_epsilon", "entropy_coeff", "entropy_coeff_final", "kl_to_init", "critic_coeff", "lr", "max_grad_norm",
-            "init_log_scale", "init_from", "ppo_threads"),
+            "clip_epsilon", "entropy_coeff", "entropy_coeff_final", "kl_to_init", "critic_coeff",
+            "lr", "max_grad_norm", "init_log_scale", "init_from", "ppo_threads"),
     "collector": ("collector", "workers", "num_envs", "ray_address", "collect_timeout_s",
                   "threads"),
     "task": ("scenario", "n_robots", "mix", "seed", "lambda0_w_p", "lambda0_w_u", "lambda0_d_safe",
