@@ -10,6 +10,7 @@ import torch
 from .. import keys as K
 from ..envs import make_env
 from ..evaluation import evaluate
+from ..evaluation.runner import EvalResult, summarize
 from ..policy import deployed_controller
 
 
@@ -22,7 +23,9 @@ def deploy_controller(module):
 def validate(module, record: bool = False) -> list:
     """Evaluate the current policy on each validation cell (``TrainConfig.validation_cells``:
     scenario, N, episodes), on its own seed family; one evaluation result per cell, the first
-    with a recorded episode when ``record``."""
+    with a recorded episode when ``record``. With ``TrainConfig.val_draws`` R > 1 each cell's
+    worlds are rolled out R times (draw r with ``replicate=r``) and its result holds all R × episodes
+    records (:func:`merge_draws`)."""
 
     cfg = module.cfg
     was_training = module.networks.training
@@ -30,13 +33,30 @@ def validate(module, record: bool = False) -> list:
     try:
         out = []
         for c, (scenario, n, episodes) in enumerate(cfg.validation_cells()):
-            out.append(evaluate(deploy_controller(module), scenario=scenario, n_robots=n,
-                                episodes=episodes, seed=cfg.val_seed,
-                                num_envs=min(episodes, 16),
-                                record=[0] if record and c == 0 else None, progress=False))
+            draws = [evaluate(deploy_controller(module), scenario=scenario, n_robots=n,
+                              episodes=episodes, seed=cfg.val_seed, num_envs=min(episodes, 16),
+                              record=[0] if record and c == 0 and r == 0 else None,
+                              progress=False, replicate=r)
+                     for r in range(cfg.val_draws)]
+            out.append(merge_draws(draws))
     finally:
         module.networks.train(was_training)
     return out
+
+
+def merge_draws(draws: list) -> EvalResult:
+    """One cell's results from several draws of the same worlds as one result: the SPEC §2
+    metrics over all their episode records (``summarize``), named and timed as the first draw,
+    with ``draws`` = how many; its recorded frames. One draw is returned unchanged."""
+    if len(draws) == 1:
+        return draws[0]
+    first = draws[0].summary
+    records = [rec for d in draws for rec in d.episodes]
+    summary = summarize(records, first["controller"], first["scenario"], first["robots"],
+                        first["seed"], [])
+    summary.update(ctrl_ms_mean=first["ctrl_ms_mean"], ctrl_ms_std=first["ctrl_ms_std"],
+                   draws=len(draws))
+    return EvalResult(summary, records, draws[0].frames)
 
 
 def pooled_summary(results: list) -> dict:

@@ -104,6 +104,12 @@ class TrainConfig:
             checkpoint-selecting ``val/success`` is then the success over all their episodes,
             and each cell is logged on its own too. Empty = one cell (``scenario``,
             ``val_robots``, ``val_episodes``).
+        val_draws: how often each validation world is rolled out (1 = once, as drawn). Draw r
+            moves every start by about 1 µm (``WorldConfig.replicate`` r), so each cell's figures
+            are the mean over the draws of the same worlds: at N = 40 rounding alone decides
+            about 40 % of the outcomes, and the checkpoint kept on one draw is the one that draw
+            favoured (``results/srl_mpc/README.md``). Costs ``val_draws`` times the validation
+            time.
         ckpt_every: Lightning checkpoint every this many batches (resume points).
         collect_timeout_s: watchdog [s]: a collector that gives no batch (or does not take new
             weights) within this time is replaced by a new one, at most 3 times (0 = off).
@@ -184,6 +190,7 @@ class TrainConfig:
     val_robots: int = 15
     val_seed: int = 1000
     val_cells: str = ""
+    val_draws: int = 1
     ckpt_every: int = 20
     collect_timeout_s: float = 300.0
     out_dir: str = "outputs/train"
@@ -221,7 +228,7 @@ class TrainConfig:
     def __post_init__(self):
         positive = ("frames", "frames_per_batch", "minibatch", "epochs", "n_robots", "num_envs",
                     "workers", "ckpt_every", "threads", "ppo_threads", "val_episodes",
-                    "val_robots")
+                    "val_robots", "val_draws")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig: {name}={getattr(self, name)} must be >= 1")
@@ -442,7 +449,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
                     "detour_keep_path", "gsf_backend", "guard_fallback", "detour_margin_m",
                     "static_d_safe_m"),
     "run": ("val_every", "val_first", "val_episodes", "val_robots", "val_seed", "val_cells",
-            "ckpt_every",
+            "val_draws", "ckpt_every",
             "out_dir", "tracking_uri", "experiment", "run_name"),
 }
 
