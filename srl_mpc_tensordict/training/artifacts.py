@@ -24,8 +24,8 @@ def validate(module, record: bool = False) -> list:
     """Evaluate the current policy on each validation cell (``TrainConfig.validation_cells``:
     scenario, N, episodes), on its own seed family; one evaluation result per cell, the first
     with a recorded episode when ``record``. With ``TrainConfig.val_draws`` R > 1 each cell's
-    worlds are rolled out R times (draw r with ``replicate=r``) and its result holds all R × episodes
-    records (:func:`merge_draws`)."""
+    worlds are rolled out R times (draw r with ``replicate=r``) and its result holds all
+    R × episodes records (:func:`merge_draws`)."""
 
     cfg = module.cfg
     was_training = module.networks.training
