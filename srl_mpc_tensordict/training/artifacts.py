@@ -33,7 +33,8 @@ def validate(module, record: bool = False) -> list:
     try:
         out = []
         for c, (scenario, n, episodes) in enumerate(cfg.validation_cells()):
-            draws = [evaluate(deploy_controller(module), scenario=scenario, n_robots=n,
+            controller = deploy_controller(module)  # evaluate resets it for every chunk
+            draws = [evaluate(controller, scenario=scenario, n_robots=n,
                               episodes=episodes, seed=cfg.val_seed, num_envs=min(episodes, 16),
                               record=[0] if record and c == 0 and r == 0 else None,
                               progress=False, replicate=r)
